@@ -1,0 +1,352 @@
+"""Train the world model of rankirl: an ensemble of Gaussian dynamics models on offline (s, a, s').
+
+Step 1 of Algorithm 1 in "Ranking Games Meet Generative World Models for Offline Inverse Reinforcement
+Learning" (Phan & Nguyen), following the world model of Offline ML-IRL (Zeng et al., NeurIPS 2023,
+arXiv 2302.07457), itself MOPO's (Yu et al., NeurIPS 2020, arXiv 2005.13239) and MBPO's (Janner et al. 2019).
+
+Each member i is a Gaussian N(mu_i(s, a), diag sigma_i^2(s, a)) over the state change s' - s, fit by
+likelihood on the dataset D = {(s, a, s')}. The dataset's rewards are never read: this is inverse RL.
+
+    python world_model.py --env hopper --dataset medium-replay
+
+The variant scripts (rankirl_*.py) carry a copy of the data loading and of `GaussianEnsemble` and load the
+checkpoint this script writes; they run it as a subprocess when no checkpoint exists yet.
+"""
+
+import os
+import random
+import time
+import urllib.error
+import urllib.request
+from dataclasses import asdict, dataclass
+from typing import Literal, Optional
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    # data
+    env: Literal["hopper", "halfcheetah", "walker2d"] = "hopper"
+    """the MuJoCo task"""
+    dataset: Literal["random", "medium", "medium-replay", "medium-expert", "expert"] = "medium-replay"
+    """the D4RL dataset the world model is trained on"""
+    data_dir: str = os.environ.get("D4RL_DATASET_DIR", os.path.expanduser("~/.d4rl/datasets"))
+    """where D4RL files live (default $D4RL_DATASET_DIR, else ~/.d4rl/datasets); missing files are downloaded"""
+    dataset_path: Optional[str] = None
+    """read this D4RL-format hdf5 file or Minari main_data.hdf5 instead of the D4RL file in --data-dir"""
+    # world model
+    num_members: int = 7
+    """ensemble size E"""
+    num_elites: int = 5
+    """members with the lowest holdout MSE, the only ones used in rollouts"""
+    hidden_dim: int = 200
+    """width of each hidden layer"""
+    num_layers: int = 4
+    """number of hidden layers"""
+    # training
+    batch_size: int = 256
+    """minibatch size per member"""
+    learning_rate: float = 1e-3
+    """Adam learning rate"""
+    holdout_ratio: float = 0.2
+    """fraction of transitions held out for early stopping and elite selection"""
+    patience: int = 5
+    """stop after this many epochs in which no member improves its holdout MSE by 1%"""
+    max_epochs: Optional[int] = None
+    """cap on training epochs (default: train until early stopping)"""
+    # run
+    seed: int = 1
+    """seed of random, numpy and torch"""
+    cuda: bool = True
+    """use CUDA when available"""
+    output_dir: str = "runs"
+    """tensorboard logs go to {output_dir}/{run_name}"""
+    save_path: Optional[str] = None
+    """checkpoint file (default {output_dir}/world_models/{env}-{dataset}.pt)"""
+
+
+# ---- data: D4RL files (or Minari's layout), checked against the env; rewards never read ----
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file_name}"
+ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
+
+
+def d4rl_file_name(env: str, dataset: str) -> str:
+    return f"{env}_{dataset.replace('-', '_')}-v2.hdf5"
+
+
+def download(url: str, path: str) -> None:
+    """Download to a temporary name and rename when complete, so a broken download never looks finished."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    partial = path + ".part"
+    try:
+        with urllib.request.urlopen(url, timeout=60) as response, open(partial, "wb") as f:
+            total, done = int(response.headers.get("Content-Length") or 0), 0
+            while chunk := response.read(1 << 20):
+                f.write(chunk)
+                done += len(chunk)
+                print(f"\rdownloading {url}: {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
+        print()
+        os.replace(partial, path)
+    except (OSError, urllib.error.URLError) as e:
+        if os.path.exists(partial):
+            os.remove(partial)
+        raise SystemExit(f"error: download of {url} failed ({e}); fetch it by hand and save it as {path}")
+
+
+def find_dataset(env: str, dataset: str, data_dir: str, dataset_path: Optional[str]) -> str:
+    if dataset_path is not None:
+        return dataset_path
+    path = os.path.join(data_dir, d4rl_file_name(env, dataset))
+    if not os.path.exists(path):
+        download(D4RL_URL.format(file_name=d4rl_file_name(env, dataset)), path)
+    return path
+
+
+def load_dataset(path: str, env_id: str) -> dict:
+    """Transitions (s, a, s') with terminals and timeouts, as float32 / bool numpy arrays of equal length."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: {path}: no such file; pass --dataset-path or --data-dir")
+    if not h5py.is_hdf5(path):
+        raise SystemExit(f"error: {path}: not an hdf5 file; expected a D4RL or Minari dataset")
+    with h5py.File(path, "r") as f:
+        if "observations" in f:  # D4RL: one flat table
+            missing = [k for k in ("observations", "actions", "terminals", "timeouts") if k not in f]
+            if missing:
+                raise SystemExit(f"error: {path}: D4RL file without {', '.join(missing)}")
+            obs, actions = f["observations"][:], f["actions"][:]
+            terminals, timeouts = f["terminals"][:].astype(bool), f["timeouts"][:].astype(bool)
+            if "next_observations" in f:
+                next_obs = f["next_observations"][:]
+            else:  # the next row is s' only inside an episode: drop each episode's last step, whose s' is unknown
+                episode_end = terminals | timeouts
+                episode_end[-1] = True
+                keep = ~episode_end
+                obs, actions, next_obs = obs[keep], actions[keep], np.concatenate([obs[1:], obs[-1:]])[keep]
+                terminals, timeouts = np.zeros(len(obs), bool), np.append(episode_end[1:], True)[keep]
+        elif any(k.startswith("episode_") for k in f):  # Minari: one group per episode, T + 1 observations
+            episodes = [f[k] for k in sorted(f, key=lambda k: int(k.split("_")[-1])) if k.startswith("episode_")]
+            missing = [k for k in ("observations", "actions", "terminations", "truncations") if k not in episodes[0]]
+            if missing:
+                raise SystemExit(f"error: {path}: Minari episode without {', '.join(missing)}")
+            obs = np.concatenate([e["observations"][:-1] for e in episodes])
+            next_obs = np.concatenate([e["observations"][1:] for e in episodes])
+            actions = np.concatenate([e["actions"][:] for e in episodes])
+            terminals = np.concatenate([e["terminations"][:] for e in episodes]).astype(bool)
+            timeouts = np.concatenate([e["truncations"][:] for e in episodes]).astype(bool)
+            ends = np.cumsum([len(e["actions"]) for e in episodes]) - 1
+            timeouts[ends] |= ~terminals[ends]  # an episode that ended without terminating was cut short
+        else:
+            raise SystemExit(f"error: {path}: neither D4RL (observations, ...) nor Minari (episode_*) layout")
+    env = gym.make(env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    if obs.ndim != 2 or obs.shape[1] != obs_dim or next_obs.shape != obs.shape:
+        raise SystemExit(f"error: {path}: observations have shape {obs.shape}, {env_id} needs (N, {obs_dim}); check --env")
+    if actions.ndim != 2 or actions.shape != (len(obs), act_dim):
+        raise SystemExit(f"error: {path}: actions have shape {actions.shape}, {env_id} needs ({len(obs)}, {act_dim})")
+    if len(terminals) != len(obs) or len(timeouts) != len(obs):
+        raise SystemExit(f"error: {path}: terminals/timeouts do not have {len(obs)} rows like the observations")
+    if not (np.isfinite(obs).all() and np.isfinite(next_obs).all() and np.isfinite(actions).all()):
+        raise SystemExit(f"error: {path}: observations or actions contain NaN or inf")
+    return dict(
+        observations=obs.astype(np.float32),
+        actions=actions.astype(np.float32),
+        next_observations=next_obs.astype(np.float32),
+        terminals=terminals,
+        timeouts=timeouts,
+    )
+
+
+# ---- the world model: E Gaussians in one vectorized module ----
+class EnsembleLinear(nn.Module):
+    """E independent linear layers applied as one batched matmul: weight [E, in, out]."""
+
+    def __init__(self, num_members: int, in_dim: int, out_dim: int):
+        super().__init__()
+        bound = 1 / np.sqrt(in_dim)  # nn.Linear's default init, per member
+        self.weight = nn.Parameter(torch.empty(num_members, in_dim, out_dim).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(num_members, 1, out_dim).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # [E, B, in] -> [E, B, out]
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class GaussianEnsemble(nn.Module):
+    """mu_i(s, a), log sigma_i^2(s, a) of the state change, for i = 1..E."""
+
+    WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)  # per layer, as MBPO and Offline ML-IRL use
+
+    def __init__(self, obs_dim: int, act_dim: int, num_members: int = 7, num_elites: int = 5, hidden_dim: int = 200, num_layers: int = 4):
+        super().__init__()
+        dims = [obs_dim + act_dim] + [hidden_dim] * num_layers + [2 * obs_dim]
+        self.layers = nn.ModuleList(EnsembleLinear(num_members, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        # learned bounds on the log-variance, so that it extrapolates no further than the data allowed
+        self.max_logvar = nn.Parameter(torch.full((obs_dim,), 0.5))
+        self.min_logvar = nn.Parameter(torch.full((obs_dim,), -10.0))
+        self.register_buffer("input_mean", torch.zeros(obs_dim + act_dim))
+        self.register_buffer("input_std", torch.ones(obs_dim + act_dim))
+        self.register_buffer("elites", torch.arange(num_elites))
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor):
+        """obs [B, obs_dim] (same input to every member) or [E, B, obs_dim] -> mean, logvar [E, B, obs_dim]"""
+        x = (torch.cat([obs, act], -1) - self.input_mean) / self.input_std
+        if x.dim() == 2:
+            x = x.expand(self.layers[0].weight.shape[0], *x.shape)
+        for layer in self.layers[:-1]:
+            x = F.silu(layer(x))
+        mean, logvar = self.layers[-1](x).chunk(2, dim=-1)
+        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)  # soft clamp from above
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)  # and from below
+        return mean, logvar
+
+
+def gaussian_nll(model: GaussianEnsemble, obs, act, delta) -> torch.Tensor:
+    """Sum over members of the mean Gaussian NLL (constants dropped), plus the 0.01 log-variance bound term."""
+    mean, logvar = model(obs, act)
+    nll = (((mean - delta) ** 2) * torch.exp(-logvar) + logvar).mean(dim=(1, 2)).sum()
+    return nll + 0.01 * (model.max_logvar.sum() - model.min_logvar.sum())
+
+
+@torch.no_grad()
+def holdout_mse(model: GaussianEnsemble, obs, act, delta, chunk: int = 16384) -> torch.Tensor:
+    """MSE of each member's mean prediction: [E]."""
+    errors = [((model(o, a)[0] - d) ** 2).mean(-1).sum(-1) for o, a, d in zip(obs.split(chunk), act.split(chunk), delta.split(chunk))]
+    return torch.stack(errors).sum(0) / len(obs)
+
+
+def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, writer: Optional[SummaryWriter] = None) -> dict:
+    """Train until no member improves its holdout MSE by 1% for `patience` epochs; keep each member's best weights."""
+    obs = torch.as_tensor(data["observations"], device=device)
+    act = torch.as_tensor(data["actions"], device=device)
+    delta = torch.as_tensor(data["next_observations"], device=device) - obs
+    num_members, n = model.layers[0].weight.shape[0], len(obs)
+    permutation = torch.randperm(n, device=device)
+    num_holdout = max(1, int(args.holdout_ratio * n))
+    holdout, train = permutation[:num_holdout], permutation[num_holdout:]
+    inputs = torch.cat([obs[train], act[train]], -1)
+    model.input_mean.copy_(inputs.mean(0))
+    model.input_std.copy_(inputs.std(0).clamp_min(1e-6))
+
+    per_member = [p for layer in model.layers for p in (layer.weight, layer.bias)]
+    optimizer = torch.optim.Adam(
+        [{"params": [layer.weight], "weight_decay": wd} for layer, wd in zip(model.layers, model.WEIGHT_DECAYS)]
+        + [{"params": [layer.bias for layer in model.layers] + [model.max_logvar, model.min_logvar], "weight_decay": 0.0}],
+        lr=args.learning_rate,
+    )
+    # each member trains on its own bootstrap resample of the training set, visited in its own order
+    bootstrap = train[torch.randint(len(train), (num_members, len(train)), device=device)]
+    best_mse = holdout_mse(model, obs[holdout], act[holdout], delta[holdout])
+    best_weights = [p.detach().clone() for p in per_member]
+    epochs_since_improvement, epoch, history = 0, 0, []
+    start = time.time()
+    while args.max_epochs is None or epoch < args.max_epochs:
+        epoch += 1
+        order = bootstrap.gather(1, torch.argsort(torch.rand(num_members, len(train), device=device), dim=1))
+        total_nll = torch.zeros((), device=device)
+        steps = max(1, len(train) // args.batch_size)
+        for batch in order[:, : steps * args.batch_size].split(args.batch_size, dim=1):  # [E, B] indices
+            loss = gaussian_nll(model, obs[batch], act[batch], delta[batch])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            total_nll += loss.detach()
+        train_nll = total_nll.item() / steps / num_members
+        mse = holdout_mse(model, obs[holdout], act[holdout], delta[holdout])
+        improved = (best_mse - mse) / best_mse > 0.01
+        with torch.no_grad():
+            for p, best in zip(per_member, best_weights):
+                best[improved] = p[improved]
+        best_mse = torch.where(improved, mse, best_mse)
+        epochs_since_improvement = 0 if improved.any() else epochs_since_improvement + 1
+        history.append(train_nll)
+
+        elapsed = time.time() - start
+        if writer is not None:
+            writer.add_scalar("losses/train_nll", train_nll, epoch)
+            writer.add_scalar("losses/holdout_mse", mse.mean().item(), epoch)
+            writer.add_scalar("losses/best_holdout_mse", best_mse.mean().item(), epoch)
+            writer.add_scalar("charts/steps_per_s", epoch * steps / elapsed, epoch)
+        left = args.patience - epochs_since_improvement
+        if args.max_epochs is not None:
+            left = min(left, args.max_epochs - epoch) if epochs_since_improvement else args.max_epochs - epoch
+        print(
+            f"epoch {epoch}: train nll {train_nll:.3f}, holdout mse {mse.mean().item():.5f} (best {best_mse.mean().item():.5f}), "
+            f"no gain for {epochs_since_improvement}/{args.patience} epochs | {epoch * steps / elapsed:.0f} steps/s, "
+            f"{elapsed / epoch:.1f} s/epoch, "
+            + (f"at most {left * elapsed / epoch / 60:.1f} min left" if args.max_epochs is not None else f"stops in >= {left} epochs"),
+            flush=True,
+        )
+        if epochs_since_improvement >= args.patience:
+            break
+    with torch.no_grad():
+        for p, best in zip(per_member, best_weights):
+            p.copy_(best)
+    model.elites.copy_(torch.argsort(best_mse)[: len(model.elites)])
+    return dict(holdout_mse=best_mse.tolist(), epochs=epoch, train_nll=history, holdout_size=num_holdout)
+
+
+def save_world_model(path: str, model: GaussianEnsemble, **info) -> None:
+    """Everything a variant needs to rebuild the model; written to a temporary name, then renamed."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    checkpoint = dict(state_dict=model.state_dict(), **info)
+    torch.save(checkpoint, path + ".tmp")
+    os.replace(path + ".tmp", path)
+
+
+def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device) -> GaussianEnsemble:
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: {path}: no world model there; train one with world_model.py")
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+        config = checkpoint["config"]
+    except Exception as e:
+        raise SystemExit(f"error: {path}: not a rankirl world model ({type(e).__name__}: {e})")
+    if checkpoint["env"] != env or (config["obs_dim"], config["act_dim"]) != (obs_dim, act_dim):
+        raise SystemExit(
+            f"error: {path}: world model for {checkpoint['env']} (obs {config['obs_dim']}, act {config['act_dim']}), "
+            f"not {env} (obs {obs_dim}, act {act_dim}); pass the right --world-model-path"
+        )
+    model = GaussianEnsemble(**config).to(device)
+    model.load_state_dict(checkpoint["state_dict"])
+    return model.eval()
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    save_path = args.save_path or os.path.join(args.output_dir, "world_models", f"{args.env}-{args.dataset}.pt")
+    run_name = f"world_model__{args.env}-{args.dataset}__{args.seed}__{int(time.time())}"
+    writer = SummaryWriter(os.path.join(args.output_dir, run_name))
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    env_id = ENV_IDS[args.env]
+    dataset_path = find_dataset(args.env, args.dataset, args.data_dir, args.dataset_path)
+    data = load_dataset(dataset_path, env_id)
+    obs_dim, act_dim = data["observations"].shape[1], data["actions"].shape[1]
+    print(f"{dataset_path}: {len(data['observations'])} transitions, obs {obs_dim}, act {act_dim}")
+    if args.num_elites > args.num_members:
+        raise SystemExit(f"error: --num-elites {args.num_elites} is more than --num-members {args.num_members}")
+
+    config = dict(obs_dim=obs_dim, act_dim=act_dim, num_members=args.num_members, num_elites=args.num_elites,
+                  hidden_dim=args.hidden_dim, num_layers=args.num_layers)
+    model = GaussianEnsemble(**config).to(device)
+    start = time.time()
+    result = fit_world_model(model, data, args, device, writer)
+    elite_mse = [result["holdout_mse"][i] for i in model.elites.tolist()]
+    save_world_model(save_path, model, config=config, env=args.env, env_id=env_id, dataset=args.dataset,
+                     dataset_path=os.path.abspath(dataset_path), elites=model.elites.tolist(),
+                     holdout_mse=result["holdout_mse"], epochs=result["epochs"], args=asdict(args))
+    writer.close()
+    print(f"trained {result['epochs']} epochs in {(time.time() - start) / 60:.1f} min; elites {model.elites.tolist()} "
+          f"holdout mse {np.mean(elite_mse):.5f} ({', '.join(f'{m:.5f}' for m in elite_mse)}); saved {save_path}")
