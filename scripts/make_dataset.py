@@ -356,9 +356,11 @@ if __name__ == "__main__":
             # speed over the last interval: the random warm-up is far faster than training steps
             sps = (step - (snapshots[-2][0] if len(snapshots) > 1 else 0)) / (time.time() - last_time)
             last_time = time.time()
-            trained = "" if step <= args.learning_starts else f" | q_loss {q_loss.item():.2f} | alpha {alpha.item():.3f}"
-            print(f"step {step}/{args.total_steps} | SPS {sps:.0f} | snapshot eval return {ret:.1f}{trained}"
-                  f" | ETA {(args.total_steps - step) / sps / 60:.1f} min", flush=True)
+            line = f"step {step}/{args.total_steps} | SPS {sps:.0f} | snapshot eval return {ret:.1f}"
+            if step > args.learning_starts:  # before that there are no losses, and the SPS says nothing of training
+                line += f" | q_loss {q_loss.item():.2f} | alpha {alpha.item():.3f}"
+                line += f" | ETA {(args.total_steps - step) / sps / 60:.1f} min"
+            print(line, flush=True)
 
     print(f"trained {args.total_steps} steps in {(time.time() - start_time) / 60:.1f} min", flush=True)
     steps = np.array([s[0] for s in snapshots])
@@ -381,28 +383,27 @@ if __name__ == "__main__":
     print(f"random return {random_return:.1f} | medium: step {steps[m]}, snapshot return {returns[m]:.1f} | "
           f"expert: step {steps[e]}, snapshot return {returns[e]:.1f}, re-evaluated {expert_return:.1f}", flush=True)
 
-    # dataset -> (transitions, returns of its complete episodes, policy's training step, policy's return)
-    parts = {}
-    for name, policy, size, i in [
-        ("random", random_policy, args.random_size, None),
-        ("medium", actor_policy(medium_actor, device, False), args.medium_size, m),
-        ("expert", actor_policy(expert_actor, device, False), args.expert_size, e),
-    ]:
-        data = collect(eval_env, policy, size, collect_seed + len(parts))
-        parts[name] = (data, complete_episode_returns(data), 0 if i is None else int(steps[i]),
-                       random_return if i is None else float(returns[i]))
+    medium_data = collect(eval_env, actor_policy(medium_actor, device, False), args.medium_size, collect_seed)
+    expert_data = collect(eval_env, actor_policy(expert_actor, device, False), args.expert_size, collect_seed + 1)
+    # name -> (transitions, training step of the policy that made them, that policy's return)
+    datasets = {
+        "random": (collect(eval_env, random_policy, args.random_size, collect_seed + 2), 0, random_return),
+        "medium": (medium_data, int(steps[m]), float(returns[m])),
+        "medium-replay": (buffer.first(int(steps[m])), int(steps[m]), float(returns[m])),
+        "expert": (expert_data, int(steps[e]), float(returns[e])),
+    }
+    episode_returns = {name: complete_episode_returns(data) for name, (data, _, _) in datasets.items()}
+    for data, _, _ in datasets.values():
         close_last_episode(data)
-    replay = buffer.first(int(steps[m]))
-    parts["medium-replay"] = (replay, complete_episode_returns(replay), int(steps[m]), float(returns[m]))
-    close_last_episode(replay)
-    (med, med_eps, *_), (exp, exp_eps, exp_step, exp_ret) = parts["medium"], parts["expert"]
     # concatenated after each part's last episode was closed, so no episode spans the seam
-    parts["medium-expert"] = ({k: np.concatenate([med[k], exp[k]]) for k in med}, med_eps + exp_eps, exp_step, exp_ret)
+    both = {k: np.concatenate([medium_data[k], expert_data[k]]) for k in medium_data}
+    datasets["medium-expert"] = (both, int(steps[e]), float(returns[e]))
+    episode_returns["medium-expert"] = episode_returns["medium"] + episode_returns["expert"]
 
     written = []
     for name in ["random", "medium", "medium-replay", "medium-expert", "expert"]:
-        data, episode_returns, policy_steps, policy_return = parts[name]
-        data_return = float(np.mean(episode_returns)) if episode_returns else float("nan")
+        data, policy_steps, policy_return = datasets[name]
+        data_return = float(np.mean(episode_returns[name])) if episode_returns[name] else float("nan")
         path = os.path.join(data_dir, d4rl_filename(args.env_id, name))
         write_hdf5(path, data, {
             "env_id": args.env_id, "dataset": name, "seed": args.seed, "sac_total_steps": args.total_steps,

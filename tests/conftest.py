@@ -14,6 +14,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 torch.set_num_threads(1)  # tests run beside other jobs on 2 cores; one thread is faster than contention
 
 
+def pytest_configure(config):
+    # the v4 envs match D4RL's data (ANCHORS.md section 4); gymnasium's nudge towards v5 is noise here
+    config.addinivalue_line("filterwarnings", "ignore:.*is out of date.*:DeprecationWarning")
+
+
 def load_script(name: str):
     """Import a top-level script by path (the scripts are not a package)."""
     spec = importlib.util.spec_from_file_location(name, os.path.join(ROOT, f"{name}.py"))

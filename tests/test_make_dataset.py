@@ -178,13 +178,19 @@ def test_bad_flags_give_a_one_line_error(flags, fragment, tmp_path):
     assert not (tmp_path / "out").exists() or not os.listdir(tmp_path / "out")
 
 
-def test_help_lists_flags_and_data_dir_default(tmp_path):
-    env = dict(os.environ, D4RL_DATASET_DIR=str(tmp_path / "from_env"))
-    proc = run_script("--help", env=env)
+def test_help_lists_flags():
+    proc = run_script("--help")
     assert proc.returncode == 0
-    for flag in ["--env-id", "--data-dir", "--total-steps", "--snapshot-every", "--medium-size", "--cuda"]:
+    for flag in ["--env-id", "--data-dir", "--total-steps", "--learning-starts", "--snapshot-every",
+                 "--snapshot-eval-episodes", "--random-size", "--medium-size", "--expert-size", "--cuda"]:
         assert flag in proc.stdout
-    assert str(tmp_path / "from_env") in proc.stdout
+
+
+def test_data_dir_default(monkeypatch):
+    monkeypatch.setenv("D4RL_DATASET_DIR", "/somewhere/d4rl")
+    assert load_script().Args().data_dir == "/somewhere/d4rl"
+    monkeypatch.delenv("D4RL_DATASET_DIR")
+    assert load_script().Args().data_dir == "~/.d4rl/datasets"
 
 
 @pytest.mark.parametrize("env_id, dataset, expected", [

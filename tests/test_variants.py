@@ -1,0 +1,215 @@
+"""What the three variant scripts share (they are line-aligned copies): each test runs on each script."""
+
+import csv
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from conftest import ROOT, collect_episodes, load_script
+
+VARIANTS = ["rankirl_ml"]
+SMOKE = ["--iterations", "2", "--policy-steps", "10", "--rollout-batch-size", "128", "--eval-every", "1",
+         "--eval-episodes", "2", "--num-expert-trajs", "5", "--no-cuda"]
+
+
+@pytest.fixture(scope="module", params=VARIANTS)
+def variant(request):
+    return load_script(request.param)
+
+
+@pytest.fixture(scope="module")
+def world_model_file(tmp_path_factory, hopper_file):
+    path = tmp_path_factory.mktemp("wm") / "hopper.pt"
+    subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(path),
+                    "--max-epochs", "1", "--no-cuda", "--output-dir", str(path.parent)], cwd=ROOT, check=True, capture_output=True)
+    return str(path)
+
+
+class FixedEnsemble(torch.nn.Module):
+    """Stands in for the world model: each member predicts a given change and log-variance."""
+
+    def __init__(self, delta, logvar):
+        super().__init__()
+        self.delta, self.logvar = torch.as_tensor(delta, dtype=torch.float32), torch.as_tensor(logvar, dtype=torch.float32)
+
+    def forward(self, obs, act):  # [E, obs_dim] per member -> [E, B, obs_dim]
+        shape = (len(self.delta), len(obs), obs.shape[-1])
+        return self.delta[:, None].expand(shape), self.logvar[:, None].expand(shape)
+
+
+def test_penalties_on_a_hand_made_ensemble(variant):
+    obs, act = torch.zeros(4, 2), torch.zeros(4, 1)
+    std = torch.tensor([[1.0, 1.0], [3.0, 4.0]])
+    model = FixedEnsemble(torch.zeros(2, 2), 2 * std.log())
+    _, u = variant.model_step(model, obs, act, "max-std")
+    torch.testing.assert_close(u, torch.full((4,), 5.0))  # max(||(1, 1)||, ||(3, 4)||)
+    # tiny sigmas, means 0 and 2 apart in each dim: the spread across members is the variance, 1 per dim
+    model = FixedEnsemble(torch.tensor([[0.0, 0.0], [2.0, 2.0]]), torch.full((2, 2), -40.0))
+    next_obs, u = variant.model_step(model, obs, act, "ensemble-var")
+    torch.testing.assert_close(u, torch.ones(4))
+    torch.testing.assert_close(variant.model_step(model, obs, act, "ensemble-std")[1], torch.ones(4))
+    # each next state is one member's sample
+    assert ((next_obs.abs() < 1e-6).all(-1) | ((next_obs - 2).abs() < 1e-6).all(-1)).all()
+    # aleatoric part: sigma^2 = 4 in every member and no spread -> var 4, std 2
+    model = FixedEnsemble(torch.zeros(3, 2), torch.full((3, 2), np.log(4.0)))
+    torch.manual_seed(0)
+    u = variant.model_step(model, torch.zeros(20000, 2), torch.zeros(20000, 1), "ensemble-var")[1]
+    assert abs(u.mean().item() - (4 + 4 * 2 / 3)) < 0.1  # plus the members' sample spread: E[var of 3 draws] = 2/3 sigma^2
+
+
+@pytest.mark.parametrize("env_name, env_id", [("hopper", "Hopper-v4"), ("walker2d", "Walker2d-v4"), ("halfcheetah", "HalfCheetah-v4")])
+def test_termination_functions_agree_with_the_real_env(variant, env_name, env_id):
+    episodes = collect_episodes(env_id, 3000, seed=3, max_episode_steps=200)
+    next_obs = torch.as_tensor(np.array([s[2] for e in episodes for s in e]), dtype=torch.float32)
+    terminated = np.array([s[4] for e in episodes for s in e])
+    done = variant.TERMINATION_FNS[env_name](next_obs).numpy()
+    np.testing.assert_array_equal(done, terminated)
+    if env_name != "halfcheetah":
+        assert terminated.sum() > 10  # the check saw real terminations
+
+
+def test_reward_output_is_clamped(variant):
+    net = variant.RewardNet(11, 3).eval()
+    with torch.no_grad():
+        net.net[-1].bias.fill_(100.0)
+        assert (net(torch.randn(8, 14)) == 10).all()
+        net.net[-1].bias.fill_(-100.0)
+        assert (net(torch.randn(8, 14)) == -10).all()
+
+
+def test_sac_update_lowers_critic_loss_on_a_fixed_batch(variant):
+    torch.manual_seed(0)
+    actor, qf, qf_target = variant.Actor(11, 3), variant.TwinQ(11, 3), variant.TwinQ(11, 3)
+    qf_target.load_state_dict(qf.state_dict())
+    log_alpha = torch.zeros(1, requires_grad=True)
+    optimizers = [torch.optim.Adam(m, lr=3e-4) for m in (actor.parameters(), qf.parameters(), [log_alpha])]
+    batch = dict(observations=torch.randn(256, 11), actions=torch.rand(256, 3) * 2 - 1, next_observations=torch.randn(256, 11),
+                 rewards=torch.randn(256), dones=(torch.rand(256) < 0.1).float())
+    args = variant.Args()
+    losses = [variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, -3.0)["qf_loss"].item() for _ in range(150)]
+    assert np.mean(losses[-10:]) < 0.5 * losses[0], (losses[0], losses[-10:])
+    assert not torch.equal(qf_target.layers[0].weight, qf.layers[0].weight)  # targets trail by Polyak averaging
+
+
+def test_twin_critics_are_independent(variant):
+    qf = variant.TwinQ(11, 3)
+    q = qf(torch.randn(5, 11), torch.randn(5, 3))
+    assert q.shape == (2, 5) and not torch.allclose(q[0], q[1])
+
+
+def test_rollout_respects_terminations_and_horizon(variant):
+    """Hopper's height falls 0.1 a step from 1.25: the step that lands below 0.7 is the last one taken."""
+    delta = torch.zeros(1, 11)
+    delta[0, 0] = -0.1
+    model = FixedEnsemble(delta, torch.full((1, 11), -40.0))
+    start = torch.zeros(6, 11)
+    start[:, 0] = torch.tensor([1.25, 1.25, 1.05, 0.85, 3.0, 3.0])  # the last two never fall below 0.7 within 10 steps
+    actor = variant.Actor(11, 3)
+    out = variant.rollout(actor, model, start, 10, variant.hopper_done, "max-std")
+    assert out["observations"].shape == (6, 10, 11) and out["actions"].shape == (6, 10, 3) and out["mask"].shape == (6, 10)
+    # from 1.25: heights 1.15 ... 0.65 after 6 steps -> 6 steps taken, the 6th terminal
+    steps = out["mask"].sum(1).tolist()
+    assert steps == [6, 6, 4, 2, 10, 10]
+    for i, n in enumerate(steps):
+        assert out["mask"][i, :n].all() and not out["mask"][i, n:].any()
+        assert out["dones"][i, n - 1] == (n < 10) and not out["dones"][i, : n - 1].any()
+    torch.testing.assert_close(out["next_observations"][:, :, 0], out["observations"][:, :, 0] - 0.1)
+
+
+def test_model_buffer_keeps_the_newest(variant):
+    buffer = variant.ModelBuffer(5, 2, 1, "cpu")
+    for start in (0, 3):
+        n = 3
+        buffer.add(dict(observations=torch.arange(start, start + n).float()[:, None].expand(n, 2), actions=torch.zeros(n, 1),
+                        next_observations=torch.zeros(n, 2), dones=torch.zeros(n, dtype=torch.bool), penalties=torch.zeros(n)))
+    assert buffer.size == 5
+    assert sorted(buffer.data["observations"][:, 0].tolist()) == [1, 2, 3, 4, 5]
+    assert set(buffer.sample(100)["observations"][:, 0].tolist()) <= {1, 2, 3, 4, 5}
+
+
+def test_evaluation_equals_a_hand_written_rollout(variant):
+    torch.manual_seed(0)
+    actor = variant.Actor(11, 3)
+    returns = variant.evaluate(actor, "Hopper-v4", 2, seed=5, device="cpu")
+    env = gym.make("Hopper-v4")
+    for i in range(2):
+        obs, _ = env.reset(seed=5 + i)
+        total, done = 0.0, False
+        while not done:
+            with torch.no_grad():
+                mean, _ = actor(torch.as_tensor(obs, dtype=torch.float32)[None])
+            obs, r, terminated, truncated, _ = env.step(torch.tanh(mean)[0].numpy())
+            total, done = total + r, terminated or truncated
+        assert returns[i] == pytest.approx(total, rel=1e-12)
+    np.testing.assert_allclose(variant.normalized_score("hopper", [-20.272305, 3234.3]), [0.0, 100.0])
+
+
+def test_expert_trajectories(variant, hopper_expert_file):
+    obs, act, mask = variant.load_expert_trajectories(hopper_expert_file, "Hopper-v4", 4, 30)
+    assert obs.shape == (4, 30, 11) and act.shape == (4, 30, 3) and mask.shape == (4, 30)
+    assert mask[:, 0].all() and (obs[~mask] == 0).all()
+    lengths = mask.sum(1)
+    assert (mask == (np.arange(30) < lengths[:, None])).all()  # real steps first, padding after
+    with pytest.raises(SystemExit, match=r"--num-expert-trajs 100000 asked for, but the file has only \d+ trajectories"):
+        variant.load_expert_trajectories(hopper_expert_file, "Hopper-v4", 100000, 30)
+
+
+def run_script(name, *flags, timeout=300):
+    return subprocess.run([sys.executable, f"{name}.py", *flags], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def read_progress(run_root):
+    (run_dir,) = [d for d in os.listdir(run_root) if d.startswith("hopper-")]
+    with open(os.path.join(run_root, run_dir, "progress.csv")) as f:
+        return os.path.join(run_root, run_dir), list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("leader", ["pal", "ral"])
+def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_file, hopper_expert_file, world_model_file):
+    out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
+                     "--world-model-path", world_model_file, "--leader", leader, "--output-dir", str(tmp_path), *SMOKE)
+    assert out.returncode == 0, out.stderr[-3000:]
+    run_dir, rows = read_progress(tmp_path)
+    assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["sac_updates"]) == 20
+    assert all(np.isfinite(float(r["normalized_score"])) and np.isfinite(float(r["eval_return"])) for r in rows)
+    assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
+    checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    assert {"actor", "qf", "qf_target", "reward_net", "actor_optimizer", "q_optimizer", "alpha_optimizer", "reward_optimizer"} <= set(checkpoint)
+    assert "final normalized score" in out.stdout.strip().splitlines()[-1]
+    assert sum(line.startswith("iter ") and "min left" in line for line in out.stdout.splitlines()) == 2
+
+
+def test_trains_the_world_model_when_missing(tmp_path, hopper_file, hopper_expert_file):
+    out = run_script("rankirl_ml", "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
+                     "--world-model-max-epochs", "1", "--output-dir", str(tmp_path), *SMOKE)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "training one with world_model.py" in out.stdout
+    assert os.path.isfile(tmp_path / "world_models" / "hopper-medium-replay.pt")
+    assert len(read_progress(tmp_path)[1]) == 2
+
+
+def _clean_error(out, *needles):
+    assert out.returncode != 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    last = out.stderr.strip().splitlines()[-1]
+    for needle in needles:
+        assert needle in last, (needle, last)
+
+
+def test_bad_input_gives_clean_errors(tmp_path, hopper_file, hopper_expert_file, world_model_file):
+    base = ["--env", "hopper", "--dataset-path", hopper_file, "--output-dir", str(tmp_path), *SMOKE]
+    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", str(tmp_path / "no_expert.hdf5"), "--world-model-path", world_model_file),
+                 "no_expert.hdf5", "no such file")
+    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path", world_model_file,
+                            "--num-expert-trajs", "100000"), "--num-expert-trajs 100000", "has only")
+    wm = load_script("world_model")
+    other = str(tmp_path / "walker.pt")
+    wm.save_world_model(other, wm.GaussianEnsemble(17, 6, hidden_dim=8), config=dict(obs_dim=17, act_dim=6, num_members=7, num_elites=5,
+                        hidden_dim=8, num_layers=4), env="walker2d")
+    base[base.index("--num-expert-trajs") + 1] = "3"
+    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path", other),
+                 "walker.pt", "walker2d", "not hopper")

@@ -1,0 +1,197 @@
+import os
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from conftest import ROOT, collect_episodes, load_script, write_d4rl, write_minari
+
+wm = load_script("world_model")
+
+
+def fit_args(**overrides):
+    return wm.Args(**{"max_epochs": 30, "seed": 0, **overrides})
+
+
+@pytest.fixture(scope="module")
+def fitted(hopper_file):
+    """A short fit on a few thousand hopper transitions, shared by the model tests."""
+    torch.manual_seed(0)
+    data = wm.load_dataset(hopper_file, "Hopper-v4")
+    model = wm.GaussianEnsemble(11, 3)
+    result = wm.fit_world_model(model, data, fit_args(), "cpu")
+    return model, result
+
+
+# ---- data loading ----
+def test_load_d4rl_layout(hopper_file, hopper_episodes):
+    data = wm.load_dataset(hopper_file, "Hopper-v4")
+    n = sum(len(e) for e in hopper_episodes)
+    assert data["observations"].shape == (n, 11) and data["next_observations"].shape == (n, 11)
+    assert data["actions"].shape == (n, 3)
+    assert data["observations"].dtype == np.float32 and data["terminals"].dtype == bool
+    np.testing.assert_allclose(data["next_observations"][0], hopper_episodes[0][0][2], rtol=1e-6)
+    # every episode ends in exactly one terminal or timeout
+    assert (data["terminals"] | data["timeouts"]).sum() == len(hopper_episodes)
+
+
+def test_next_row_is_next_observation_only_inside_an_episode(tmp_path, hopper_episodes):
+    path = write_d4rl(tmp_path / "no_next.hdf5", hopper_episodes, with_next_observations=False)
+    data = wm.load_dataset(str(path), "Hopper-v4")
+    full = wm.load_dataset(str(write_d4rl(tmp_path / "next.hdf5", hopper_episodes)), "Hopper-v4")
+    # the last step of each episode has no known s' and is dropped; the rest match the true next states
+    assert len(data["observations"]) == len(full["observations"]) - len(hopper_episodes)
+    keep = ~(full["terminals"] | full["timeouts"])
+    np.testing.assert_array_equal(data["next_observations"], full["next_observations"][keep])
+    np.testing.assert_array_equal(data["observations"], full["observations"][keep])
+    # episode boundaries survive, now on the step before the dropped one
+    ends = np.flatnonzero(data["timeouts"])
+    assert len(ends) == sum(len(e) > 1 for e in hopper_episodes)
+    assert not np.allclose(data["next_observations"][ends[0]], data["observations"][ends[0] + 1])
+
+
+def test_minari_layout_matches_d4rl(tmp_path, hopper_episodes):
+    d4rl = wm.load_dataset(str(write_d4rl(tmp_path / "d.hdf5", hopper_episodes)), "Hopper-v4")
+    minari = wm.load_dataset(str(write_minari(tmp_path / "main_data.hdf5", hopper_episodes)), "Hopper-v4")
+    for key in ("observations", "actions", "next_observations", "terminals", "timeouts"):
+        np.testing.assert_array_equal(minari[key], d4rl[key], err_msg=key)
+
+
+def _one_line_error(excinfo, *needles):
+    message = str(excinfo.value)
+    assert "\n" not in message and message.startswith("error:")
+    for needle in needles:
+        assert needle in message, (needle, message)
+
+
+def test_bad_files_give_one_line_errors(tmp_path, hopper_file):
+    with pytest.raises(SystemExit) as e:
+        wm.load_dataset(str(tmp_path / "missing.hdf5"), "Hopper-v4")
+    _one_line_error(e, "missing.hdf5", "no such file")
+
+    (tmp_path / "text.hdf5").write_text("not hdf5")
+    with pytest.raises(SystemExit) as e:
+        wm.load_dataset(str(tmp_path / "text.hdf5"), "Hopper-v4")
+    _one_line_error(e, "text.hdf5", "not an hdf5")
+
+    with h5py.File(tmp_path / "keys.hdf5", "w") as f:
+        f["observations"] = np.zeros((5, 11), np.float32)
+        f["actions"] = np.zeros((5, 3), np.float32)
+    with pytest.raises(SystemExit) as e:
+        wm.load_dataset(str(tmp_path / "keys.hdf5"), "Hopper-v4")
+    _one_line_error(e, "keys.hdf5", "terminals", "timeouts")
+
+    with pytest.raises(SystemExit) as e:
+        wm.load_dataset(hopper_file, "HalfCheetah-v4")
+    _one_line_error(e, hopper_file, "17")
+
+
+def test_download_to_temporary_name_then_rename(tmp_path, hopper_file, monkeypatch):
+    source = tmp_path / "mirror"
+    source.mkdir()
+    name = wm.d4rl_file_name("hopper", "medium-replay")
+    os.symlink(hopper_file, source / name)
+    monkeypatch.setattr(wm, "D4RL_URL", f"file://{source}/{{file_name}}")
+    path = wm.find_dataset("hopper", "medium-replay", str(tmp_path / "cache"), None)
+    assert path == str(tmp_path / "cache" / "hopper_medium_replay-v2.hdf5")
+    assert os.listdir(tmp_path / "cache") == ["hopper_medium_replay-v2.hdf5"]
+    assert wm.load_dataset(path, "Hopper-v4")["observations"].shape[1] == 11
+
+
+def test_failed_download_names_url_and_place(tmp_path, monkeypatch):
+    monkeypatch.setattr(wm, "D4RL_URL", "http://127.0.0.1:9/{file_name}")
+    with pytest.raises(SystemExit) as e:
+        wm.find_dataset("hopper", "expert", str(tmp_path), None)
+    _one_line_error(e, "http://127.0.0.1:9/hopper_expert-v2.hdf5", str(tmp_path / "hopper_expert-v2.hdf5"))
+    assert os.listdir(tmp_path) == []  # no partial file left
+
+
+# ---- the model ----
+def test_shapes_and_log_variance_bounds():
+    model = wm.GaussianEnsemble(11, 3, num_members=7, num_elites=5)
+    with torch.no_grad():
+        model.max_logvar.fill_(0.3)
+        model.min_logvar.fill_(-4.0)
+    obs, act = 1000 * torch.randn(64, 11), 1000 * torch.randn(64, 3)  # far out: raw log-variances are extreme
+    mean, logvar = model(obs, act)
+    assert mean.shape == logvar.shape == (7, 64, 11)
+    # the two soft clamps keep it in [min, min + softplus(max - min)], a hair above max
+    upper = -4.0 + torch.nn.functional.softplus(torch.tensor(4.3))
+    assert (logvar <= upper).all() and (logvar >= -4.0).all() and upper < 0.32
+    assert logvar.max() > 0.29 and logvar.min() < -3.99  # both bounds are reached out there
+    assert model(obs.expand(7, 64, 11), act.expand(7, 64, 3))[0].shape == (7, 64, 11)
+
+
+def test_weights_are_vectorized():
+    model = wm.GaussianEnsemble(11, 3, num_members=7)
+    assert [tuple(l.weight.shape) for l in model.layers] == [(7, 14, 200), (7, 200, 200), (7, 200, 200), (7, 200, 200), (7, 200, 22)]
+    assert not any(isinstance(m, torch.nn.Linear) for m in model.modules())
+
+
+def test_fit_lowers_nll_and_beats_no_change_baseline(fitted):
+    model, result = fitted
+    assert result["train_nll"][-1] < result["train_nll"][0] - 1.0
+    test = collect_episodes("Hopper-v4", 1500, seed=123)
+    obs, act, next_obs = (torch.as_tensor(np.array(x), dtype=torch.float32) for x in list(zip(*[s for e in test for s in e]))[:3])
+    mse = wm.holdout_mse(model, obs, act, next_obs - obs)
+    baseline = ((next_obs - obs) ** 2).sum(-1).mean()  # "nothing changes": s' = s
+    elites = model.elites
+    assert mse[elites].mean() < 0.2 * baseline, (mse[elites].mean(), baseline)
+    assert len(set(elites.tolist())) == 5
+    # elites are the members with the lowest holdout MSE
+    assert set(elites.tolist()) == set(np.argsort(result["holdout_mse"])[:5].tolist())
+
+
+def test_save_load_predict_round_trip(tmp_path, fitted):
+    model, result = fitted
+    path = str(tmp_path / "wm" / "hopper.pt")
+    wm.save_world_model(path, model, config=dict(obs_dim=11, act_dim=3, num_members=7, num_elites=5, hidden_dim=200, num_layers=4),
+                        env="hopper", elites=model.elites.tolist(), holdout_mse=result["holdout_mse"])
+    assert os.listdir(tmp_path / "wm") == ["hopper.pt"]
+    loaded = wm.load_world_model(path, "hopper", 11, 3, "cpu")
+    obs, act = torch.randn(32, 11), torch.randn(32, 3)
+    for a, b in zip(model(obs, act), loaded(obs, act)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert torch.equal(loaded.elites, model.elites) and torch.equal(loaded.input_std, model.input_std)
+    with pytest.raises(SystemExit) as e:
+        wm.load_world_model(path, "walker2d", 17, 6, "cpu")
+    _one_line_error(e, path, "hopper")
+
+
+def test_rewards_are_never_read(tmp_path, hopper_episodes):
+    """The same fit on a file with true rewards and on one with NaN rewards gives identical weights."""
+    weights = []
+    for nan in (True, False):
+        path = write_d4rl(tmp_path / f"nan_{nan}.hdf5", hopper_episodes[:60], nan_rewards=nan)
+        torch.manual_seed(0)
+        model = wm.GaussianEnsemble(11, 3, num_members=3, num_elites=2, hidden_dim=32)
+        wm.fit_world_model(model, wm.load_dataset(str(path), "Hopper-v4"), fit_args(max_epochs=2), "cpu")
+        weights.append(model.state_dict())
+    for k in weights[0]:
+        assert torch.equal(weights[0][k], weights[1][k]), k
+
+
+def test_cli_end_to_end(tmp_path, hopper_file):
+    save = tmp_path / "model.pt"
+    out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(save),
+                          "--max-epochs", "2", "--no-cuda", "--output-dir", str(tmp_path / "runs")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.strip().splitlines()
+    assert sum(line.startswith("epoch ") for line in lines) == 2 and "left" in lines[-2]
+    assert lines[-1].endswith(f"saved {save}") and "holdout mse" in lines[-1]
+    checkpoint = torch.load(save, weights_only=True)
+    assert {"state_dict", "config", "env", "dataset_path", "elites", "holdout_mse", "args"} <= set(checkpoint)
+    assert len(checkpoint["holdout_mse"]) == 7 and len(checkpoint["elites"]) == 5
+    events = [f for root, _, files in os.walk(tmp_path / "runs") for f in files if f.startswith("events.out.tfevents")]
+    assert events
+
+
+def test_cli_bad_input_is_one_clean_line(tmp_path):
+    out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", str(tmp_path / "nope.hdf5"),
+                          "--no-cuda", "--output-dir", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    assert "nope.hdf5: no such file" in out.stderr.strip().splitlines()[-1]
