@@ -11,7 +11,9 @@ import pytest
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-torch.set_num_threads(1)  # tests run beside other jobs on 2 cores; one thread is faster than contention
+# Tiny tensors on 2 shared cores: a second thread only waits for the first (and stalls when another job runs)
+torch.set_num_threads(1)
+ONE_THREAD = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
 def pytest_configure(config):

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ROOT, collect_episodes, load_script
+from conftest import ONE_THREAD, ROOT, collect_episodes, load_script
 
-VARIANTS = ["rankirl_ml"]
+VARIANTS = ["rankirl_ml", "rankirl_rank", "rankirl_ml_rank"]
 SMOKE = ["--iterations", "2", "--policy-steps", "10", "--rollout-batch-size", "128", "--eval-every", "1",
          "--eval-episodes", "2", "--num-expert-trajs", "5", "--no-cuda"]
 
@@ -26,7 +26,7 @@ def variant(request):
 def world_model_file(tmp_path_factory, hopper_file):
     path = tmp_path_factory.mktemp("wm") / "hopper.pt"
     subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(path),
-                    "--max-epochs", "1", "--no-cuda", "--output-dir", str(path.parent)], cwd=ROOT, check=True, capture_output=True)
+                    "--max-epochs", "1", "--no-cuda", "--output-dir", str(path.parent)], cwd=ROOT, check=True, capture_output=True, env=ONE_THREAD)
     return str(path)
 
 
@@ -160,7 +160,7 @@ def test_expert_trajectories(variant, hopper_expert_file):
 
 
 def run_script(name, *flags, timeout=300):
-    return subprocess.run([sys.executable, f"{name}.py", *flags], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([sys.executable, f"{name}.py", *flags], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=ONE_THREAD)
 
 
 def read_progress(run_root):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ROOT, collect_episodes, load_script, write_d4rl, write_minari
+from conftest import ONE_THREAD, ROOT, collect_episodes, load_script, write_d4rl, write_minari
 
 wm = load_script("world_model")
 
@@ -178,7 +178,7 @@ def test_cli_end_to_end(tmp_path, hopper_file):
     save = tmp_path / "model.pt"
     out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(save),
                           "--max-epochs", "2", "--no-cuda", "--output-dir", str(tmp_path / "runs")],
-                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+                         cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
     assert out.returncode == 0, out.stderr
     lines = out.stdout.strip().splitlines()
     assert sum(line.startswith("epoch ") for line in lines) == 2 and "left" in lines[-2]
@@ -192,6 +192,6 @@ def test_cli_end_to_end(tmp_path, hopper_file):
 
 def test_cli_bad_input_is_one_clean_line(tmp_path):
     out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", str(tmp_path / "nope.hdf5"),
-                          "--no-cuda", "--output-dir", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+                          "--no-cuda", "--output-dir", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120, env=ONE_THREAD)
     assert out.returncode != 0 and "Traceback" not in out.stderr
     assert "nope.hdf5: no such file" in out.stderr.strip().splitlines()[-1]

@@ -1,0 +1,726 @@
+"""rankirl, variant "ML + Rank": offline ML-IRL with the ranking loss as a regularizer.
+
+Implements the "ML + Rank" variant of "Ranking Games Meet Generative World Models for Offline Inverse
+Reinforcement Learning" (Phan & Nguyen): the reward loss of Offline ML-IRL (Zeng, Li, Garcia, Hong, NeurIPS
+2023, arXiv 2302.07457), expert minus agent reward (eq. 3), plus rank-game's ranking loss (Sikchi, Saran, Goo,
+Niekum, TMLR 2023, arXiv 2202.03481) with mixup-generated rankings and exp-beta targets (eq. 5-6), inside the
+bi-level game: SAC (Haarnoja et al. 2018, arXiv 1801.01290) is soft-optimal for r(s, a) - lambda * U(s, a) on
+MOPO-style penalized model rollouts (Yu et al. 2020, arXiv 2005.13239).
+
+    python rankirl_ml_rank.py --env hopper
+
+A line-aligned copy of rankirl_rank.py: `diff rankirl_rank.py rankirl_ml_rank.py` shows only the added ML term
+and its flag. Neither training nor the reward ever reads the dataset's rewards or the true environment; the
+real gymnasium env is used for evaluation only.
+"""
+import csv
+import os
+import random
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from dataclasses import asdict, dataclass
+from typing import Literal, Optional
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    # data
+    env: Literal["hopper", "halfcheetah", "walker2d"] = "hopper"
+    """the MuJoCo task"""
+    dataset: Literal["random", "medium", "medium-replay", "medium-expert", "expert"] = "medium-replay"
+    """the D4RL dataset D of transitions (s, a, s') that the world model was trained on"""
+    data_dir: str = os.environ.get("D4RL_DATASET_DIR", os.path.expanduser("~/.d4rl/datasets"))
+    """where D4RL files live (default $D4RL_DATASET_DIR, else ~/.d4rl/datasets); missing files are downloaded"""
+    dataset_path: Optional[str] = None
+    """read this D4RL-format hdf5 file or Minari main_data.hdf5 instead of the D4RL file in --data-dir"""
+    expert_dataset_path: Optional[str] = None
+    """expert demonstrations (default: D4RL's <env>-expert-v2 in --data-dir)"""
+    num_expert_trajs: int = 10
+    """number of expert trajectories, taken from the start of the expert file"""
+    # world model
+    world_model_path: Optional[str] = None
+    """checkpoint of world_model.py (default {output_dir}/world_models/{env}-{dataset}.pt; trained if missing)"""
+    world_model_max_epochs: Optional[int] = None
+    """--max-epochs for world_model.py when the world model has to be trained first"""
+    # conservative MDP (eq. 2b)
+    penalty: Optional[Literal["max-std", "ensemble-std", "ensemble-var"]] = None
+    """uncertainty U(s, a) (default per task, see TASK_DEFAULTS)"""
+    penalty_coef: Optional[float] = None
+    """lambda in r(s, a) - lambda * U(s, a) (default per task)"""
+    rollout_length: Optional[int] = None
+    """model rollout horizon h (default per task)"""
+    rollout_batch_size: int = 50_000
+    """start states drawn from the dataset for model rollouts, each iteration"""
+    model_retain_iterations: int = 5
+    """the model buffer keeps the rollouts of this many iterations"""
+    real_ratio: float = 0.05
+    """fraction of each SAC batch drawn from the dataset instead of model rollouts"""
+    # SAC
+    iterations: int = 1000
+    """iterations of Algorithm 1"""
+    policy_steps: int = 1000
+    """SAC updates per iteration"""
+    batch_size: int = 256
+    """SAC batch size"""
+    gamma: float = 0.99
+    """discount factor"""
+    tau: float = 0.005
+    """target network smoothing coefficient"""
+    policy_lr: float = 3e-4
+    """actor learning rate"""
+    q_lr: float = 3e-4
+    """critic learning rate"""
+    alpha_lr: float = 3e-4
+    """entropy temperature learning rate; the target entropy is -|A|"""
+    # reward learning
+    reward_lr: float = 1e-4
+    """reward net Adam learning rate"""
+    reward_weight_decay: float = 1e-3
+    """reward net Adam weight decay"""
+    reward_horizon: int = 200
+    """steps of each expert trajectory, and of each agent rollout from the same initial state, in a reward update"""
+    leader: Literal["pal", "ral"] = "pal"
+    """pal: the reward follows, refit on the newest rollouts; ral: the reward leads with small steps on all rollouts so far"""
+    reward_every: int = 1
+    """iterations between reward updates"""
+    reward_steps: Optional[int] = None
+    """gradient steps per reward update (default: pal 50, a cap with early stopping; ral 5, fixed)"""
+    reward_patience: int = 3
+    """pal: stop a reward update after this many steps without a lower held-out loss"""
+    rank_k: float = 10.0
+    """k: the expert's regression target; the agent's is 0 (eq. 5)"""
+    rank_beta: float = -1.0
+    """beta of the exp-beta targets: 0 is linear, < 0 concave (rank-game uses -1 on MuJoCo locomotion)"""
+    rank_levels: int = 6
+    """ranking levels p + 2 of eq. 6, agent and expert included, evenly spaced in lambda"""
+    rank_coef: float = 1.0
+    """weight of the ranking loss added to the ML loss"""
+    # evaluation and logging
+    eval_every: int = 5
+    """iterations between evaluations in the real env"""
+    eval_episodes: int = 10
+    """deterministic episodes per evaluation"""
+    eval_env_id: Optional[str] = None
+    """gymnasium env for evaluation (default Hopper-v4 / HalfCheetah-v4 / Walker2d-v4)"""
+    seed: int = 1
+    """seed of random, numpy, torch and the evaluation episodes"""
+    cuda: bool = True
+    """use CUDA when available"""
+    output_dir: str = "runs"
+    """runs are written to {output_dir}/{run_name}"""
+
+
+# (rollout length h, penalty coefficient lambda, penalty U) from Offline ML-IRL's configs (ANCHORS.md section 2).
+# Pairs they do not list borrow a neighbour: expert data is as narrow as medium-expert, random data as broad
+# as medium-replay.
+TASK_DEFAULTS = {
+    ("hopper", "medium"): (43, 37.28, "ensemble-std"),
+    ("hopper", "medium-replay"): (43, 5.90, "max-std"),
+    ("hopper", "medium-expert"): (43, 5.90, "max-std"),
+    ("halfcheetah", "medium"): (6, 5.92, "ensemble-var"),
+    ("halfcheetah", "medium-replay"): (37, 0.96, "ensemble-var"),
+    ("halfcheetah", "medium-expert"): (5, 4.56, "max-std"),
+    ("walker2d", "medium"): (37, 0.99, "ensemble-std"),
+    ("walker2d", "medium-replay"): (37, 0.99, "ensemble-std"),
+    ("walker2d", "medium-expert"): (37, 0.99, "ensemble-std"),
+}
+TASK_DEFAULTS.update({(env, "expert"): TASK_DEFAULTS[(env, "medium-expert")] for env in ("hopper", "halfcheetah", "walker2d")})
+TASK_DEFAULTS.update({(env, "random"): TASK_DEFAULTS[(env, "medium-replay")] for env in ("hopper", "halfcheetah", "walker2d")})
+
+
+# ---- data: D4RL files (or Minari's layout), checked against the env; rewards never read ----
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file_name}"
+ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
+D4RL_REF_SCORES = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0), "walker2d": (1.629008, 4592.3)}
+
+
+def d4rl_file_name(env: str, dataset: str) -> str:
+    return f"{env}_{dataset.replace('-', '_')}-v2.hdf5"
+
+
+def download(url: str, path: str) -> None:
+    """Download to a temporary name and rename when complete, so a broken download never looks finished."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    partial = path + ".part"
+    try:
+        with urllib.request.urlopen(url, timeout=60) as response, open(partial, "wb") as f:
+            total, done = int(response.headers.get("Content-Length") or 0), 0
+            while chunk := response.read(1 << 20):
+                f.write(chunk)
+                done += len(chunk)
+                print(f"\rdownloading {url}: {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
+        print()
+        os.replace(partial, path)
+    except (OSError, urllib.error.URLError) as e:
+        if os.path.exists(partial):
+            os.remove(partial)
+        raise SystemExit(f"error: download of {url} failed ({e}); fetch it by hand and save it as {path}")
+
+
+def find_dataset(env: str, dataset: str, data_dir: str, dataset_path: Optional[str]) -> str:
+    if dataset_path is not None:
+        return dataset_path
+    path = os.path.join(data_dir, d4rl_file_name(env, dataset))
+    if not os.path.exists(path):
+        download(D4RL_URL.format(file_name=d4rl_file_name(env, dataset)), path)
+    return path
+
+
+def load_dataset(path: str, env_id: str) -> dict:
+    """Transitions (s, a, s') with terminals and timeouts, as float32 / bool numpy arrays of equal length."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: {path}: no such file; pass --dataset-path or --data-dir")
+    if not h5py.is_hdf5(path):
+        raise SystemExit(f"error: {path}: not an hdf5 file; expected a D4RL or Minari dataset")
+    with h5py.File(path, "r") as f:
+        if "observations" in f:  # D4RL: one flat table
+            missing = [k for k in ("observations", "actions", "terminals", "timeouts") if k not in f]
+            if missing:
+                raise SystemExit(f"error: {path}: D4RL file without {', '.join(missing)}")
+            obs, actions = f["observations"][:], f["actions"][:]
+            terminals, timeouts = f["terminals"][:].astype(bool), f["timeouts"][:].astype(bool)
+            if "next_observations" in f:
+                next_obs = f["next_observations"][:]
+            else:  # the next row is s' only inside an episode: drop each episode's last step, whose s' is unknown
+                episode_end = terminals | timeouts
+                episode_end[-1] = True
+                keep = ~episode_end
+                obs, actions, next_obs = obs[keep], actions[keep], np.concatenate([obs[1:], obs[-1:]])[keep]
+                terminals, timeouts = np.zeros(len(obs), bool), np.append(episode_end[1:], True)[keep]
+        elif any(k.startswith("episode_") for k in f):  # Minari: one group per episode, T + 1 observations
+            episodes = [f[k] for k in sorted(f, key=lambda k: int(k.split("_")[-1])) if k.startswith("episode_")]
+            missing = [k for k in ("observations", "actions", "terminations", "truncations") if k not in episodes[0]]
+            if missing:
+                raise SystemExit(f"error: {path}: Minari episode without {', '.join(missing)}")
+            obs = np.concatenate([e["observations"][:-1] for e in episodes])
+            next_obs = np.concatenate([e["observations"][1:] for e in episodes])
+            actions = np.concatenate([e["actions"][:] for e in episodes])
+            terminals = np.concatenate([e["terminations"][:] for e in episodes]).astype(bool)
+            timeouts = np.concatenate([e["truncations"][:] for e in episodes]).astype(bool)
+            ends = np.cumsum([len(e["actions"]) for e in episodes]) - 1
+            timeouts[ends] |= ~terminals[ends]  # an episode that ended without terminating was cut short
+        else:
+            raise SystemExit(f"error: {path}: neither D4RL (observations, ...) nor Minari (episode_*) layout")
+    env = gym.make(env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    if obs.ndim != 2 or obs.shape[1] != obs_dim or next_obs.shape != obs.shape:
+        raise SystemExit(f"error: {path}: observations have shape {obs.shape}, {env_id} needs (N, {obs_dim}); check --env")
+    if actions.ndim != 2 or actions.shape != (len(obs), act_dim):
+        raise SystemExit(f"error: {path}: actions have shape {actions.shape}, {env_id} needs ({len(obs)}, {act_dim})")
+    if len(terminals) != len(obs) or len(timeouts) != len(obs):
+        raise SystemExit(f"error: {path}: terminals/timeouts do not have {len(obs)} rows like the observations")
+    if not (np.isfinite(obs).all() and np.isfinite(next_obs).all() and np.isfinite(actions).all()):
+        raise SystemExit(f"error: {path}: observations or actions contain NaN or inf")
+    return dict(
+        observations=obs.astype(np.float32),
+        actions=actions.astype(np.float32),
+        next_observations=next_obs.astype(np.float32),
+        terminals=terminals,
+        timeouts=timeouts,
+    )
+
+
+def load_expert_trajectories(path: str, env_id: str, num_trajs: int, horizon: int):
+    """The first `num_trajs` trajectories (split at terminals and timeouts), cut or padded to `horizon` steps.
+    Returns obs [N, H, obs_dim], actions [N, H, act_dim] and a mask [N, H] of the real steps."""
+    data = load_dataset(path, env_id)
+    ends = np.flatnonzero(data["terminals"] | data["timeouts"]) + 1
+    if len(ends) == 0 or ends[-1] != len(data["observations"]):
+        ends = np.append(ends, len(data["observations"]))
+    if num_trajs > len(ends):
+        raise SystemExit(f"error: {path}: --num-expert-trajs {num_trajs} asked for, but the file has only {len(ends)} trajectories")
+    starts = np.concatenate([[0], ends[:-1]])
+    obs = np.zeros((num_trajs, horizon, data["observations"].shape[1]), np.float32)
+    actions = np.zeros((num_trajs, horizon, data["actions"].shape[1]), np.float32)
+    mask = np.zeros((num_trajs, horizon), bool)
+    for i, (start, end) in enumerate(zip(starts[:num_trajs], ends[:num_trajs])):
+        length = min(end - start, horizon)
+        obs[i, :length] = data["observations"][start : start + length]
+        actions[i, :length] = data["actions"][start : start + length]
+        mask[i, :length] = True
+    return obs, actions, mask
+
+
+# ---- the world model: copied from world_model.py; rollouts use only the elites ----
+class EnsembleLinear(nn.Module):
+    """E independent linear layers applied as one batched matmul: weight [E, in, out]."""
+
+    def __init__(self, num_members: int, in_dim: int, out_dim: int):
+        super().__init__()
+        bound = 1 / np.sqrt(in_dim)  # nn.Linear's default init, per member
+        self.weight = nn.Parameter(torch.empty(num_members, in_dim, out_dim).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(num_members, 1, out_dim).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # [E, B, in] -> [E, B, out]
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class GaussianEnsemble(nn.Module):
+    """mu_i(s, a), log sigma_i^2(s, a) of the state change, for i = 1..E."""
+
+    def __init__(self, obs_dim: int, act_dim: int, num_members: int = 7, num_elites: int = 5, hidden_dim: int = 200, num_layers: int = 4):
+        super().__init__()
+        dims = [obs_dim + act_dim] + [hidden_dim] * num_layers + [2 * obs_dim]
+        self.layers = nn.ModuleList(EnsembleLinear(num_members, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        self.max_logvar = nn.Parameter(torch.full((obs_dim,), 0.5))
+        self.min_logvar = nn.Parameter(torch.full((obs_dim,), -10.0))
+        self.register_buffer("input_mean", torch.zeros(obs_dim + act_dim))
+        self.register_buffer("input_std", torch.ones(obs_dim + act_dim))
+        self.register_buffer("elites", torch.arange(num_elites))
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor):
+        """obs [B, obs_dim] (same input to every member) or [E, B, obs_dim] -> mean, logvar [E, B, obs_dim]"""
+        x = (torch.cat([obs, act], -1) - self.input_mean) / self.input_std
+        if x.dim() == 2:
+            x = x.expand(self.layers[0].weight.shape[0], *x.shape)
+        for layer in self.layers[:-1]:
+            x = F.silu(layer(x))
+        mean, logvar = self.layers[-1](x).chunk(2, dim=-1)
+        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return mean, logvar
+
+
+def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device) -> GaussianEnsemble:
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: {path}: no world model there; train one with world_model.py")
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+        config = checkpoint["config"]
+    except Exception as e:
+        raise SystemExit(f"error: {path}: not a rankirl world model ({type(e).__name__}: {e})")
+    if checkpoint["env"] != env or (config["obs_dim"], config["act_dim"]) != (obs_dim, act_dim):
+        raise SystemExit(
+            f"error: {path}: world model for {checkpoint['env']} (obs {config['obs_dim']}, act {config['act_dim']}), "
+            f"not {env} (obs {obs_dim}, act {act_dim}); pass the right --world-model-path"
+        )
+    model = GaussianEnsemble(**config).to(device)
+    model.load_state_dict(checkpoint["state_dict"])
+    for layer in model.layers:  # MBPO/MOPO roll out with the elites only: drop the other members
+        layer.weight = nn.Parameter(layer.weight[model.elites])
+        layer.bias = nn.Parameter(layer.bias[model.elites])
+    return model.eval().requires_grad_(False)
+
+
+# termination functions of the real envs (gymnasium v4 `is_healthy`), on next states [B, obs_dim] -> [B] bool
+def hopper_done(obs: torch.Tensor) -> torch.Tensor:
+    height, angle = obs[:, 0], obs[:, 1]
+    healthy = (obs[:, 1:].abs() < 100).all(-1) & (height > 0.7) & (angle.abs() < 0.2)
+    return ~(healthy & torch.isfinite(obs).all(-1))
+
+
+def walker2d_done(obs: torch.Tensor) -> torch.Tensor:
+    height, angle = obs[:, 0], obs[:, 1]
+    healthy = (height > 0.8) & (height < 2.0) & (angle > -1.0) & (angle < 1.0)
+    return ~(healthy & torch.isfinite(obs).all(-1))
+
+
+def halfcheetah_done(obs: torch.Tensor) -> torch.Tensor:
+    return ~torch.isfinite(obs).all(-1)  # never terminates; only a diverged model state ends a branch
+
+
+TERMINATION_FNS = {"hopper": hopper_done, "walker2d": walker2d_done, "halfcheetah": halfcheetah_done}
+
+
+# ---- the conservative MDP (eq. 2b): model steps with uncertainty U(s, a), and rollouts ----
+@torch.no_grad()
+def model_step(model: GaussianEnsemble, obs: torch.Tensor, act: torch.Tensor, penalty: str):
+    """s' ~ a random elite per sample; U(s, a) from all elites. [B, obs_dim] -> next_obs [B, obs_dim], U [B]"""
+    mean, logvar = model(obs, act)  # [E, B, obs_dim]
+    std = torch.exp(0.5 * logvar)
+    samples = obs + mean + std * torch.randn_like(mean)
+    member = torch.randint(len(mean), (len(obs),), device=obs.device)
+    next_obs = samples[member, torch.arange(len(obs), device=obs.device)]
+    if penalty == "max-std":  # MOPO: max_i ||sigma_i(s, a)||_2
+        uncertainty = std.norm(dim=-1).amax(0)
+    else:  # mean over state dims of the ensemble's total variance: aleatoric + across members
+        variance = ((std**2).mean(0) + samples.var(0, correction=0)).mean(-1)
+        uncertainty = variance if penalty == "ensemble-var" else variance.sqrt()
+    return next_obs, uncertainty
+
+
+@torch.no_grad()
+def rollout(actor, model: GaussianEnsemble, start_obs: torch.Tensor, horizon: int, done_fn, penalty: str) -> dict:
+    """Roll the stochastic policy `horizon` steps in the model from each start state. Returns [N, H, ...] tensors
+    and `mask`, true for steps taken before the branch terminated."""
+    obs = start_obs
+    alive = torch.ones(len(obs), dtype=torch.bool, device=obs.device)
+    steps = []
+    for _ in range(horizon):
+        act, _ = actor.sample(obs)
+        next_obs, uncertainty = model_step(model, obs, act, penalty)
+        done = done_fn(next_obs)
+        steps.append((obs, act, next_obs, done, uncertainty, alive))
+        alive = alive & ~done
+        obs = torch.where(alive[:, None], next_obs, obs)  # frozen after termination, so it cannot diverge
+    keys = ("observations", "actions", "next_observations", "dones", "penalties", "mask")
+    return {k: torch.stack(v, dim=1) for k, v in zip(keys, zip(*steps))}
+
+
+class ModelBuffer:
+    """Ring buffer of model transitions; holds the rollouts of the last `model_retain_iterations` iterations."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device):
+        self.data = dict(
+            observations=torch.zeros(capacity, obs_dim, device=device),
+            actions=torch.zeros(capacity, act_dim, device=device),
+            next_observations=torch.zeros(capacity, obs_dim, device=device),
+            dones=torch.zeros(capacity, device=device),
+            penalties=torch.zeros(capacity, device=device),
+        )
+        self.capacity, self.position, self.size = capacity, 0, 0
+
+    def add(self, transitions: dict) -> None:
+        n = len(transitions["observations"])
+        index = (self.position + torch.arange(n, device=self.data["dones"].device)) % self.capacity
+        for k, v in self.data.items():
+            v[index] = transitions[k].to(v.dtype)
+        self.position, self.size = (self.position + n) % self.capacity, min(self.size + n, self.capacity)
+
+    def sample(self, batch_size: int) -> dict:
+        index = torch.randint(self.size, (batch_size,), device=self.data["dones"].device)
+        return {k: v[index] for k, v in self.data.items()}
+
+
+# ---- SAC (the lower level, eq. 2b) ----
+class Actor(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int = 256):
+        super().__init__()
+        self.trunk = nn.Sequential(
+            nn.Linear(obs_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
+            nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
+        )
+        self.mean = nn.Linear(hidden_dim, act_dim)
+        self.log_std = nn.Linear(hidden_dim, act_dim)
+
+    def forward(self, obs: torch.Tensor):
+        h = self.trunk(obs)
+        return self.mean(h), self.log_std(h).clamp(-20, 2)
+
+    def sample(self, obs: torch.Tensor):
+        """a = tanh(u), u ~ N(mean, std): action [B, A] and log pi(a|s) [B]"""
+        mean, log_std = self(obs)
+        u = mean + log_std.exp() * torch.randn_like(mean)
+        log_prob = (-0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
+        log_prob = log_prob - (2 * (np.log(2) - u - F.softplus(-2 * u))).sum(-1)  # tanh change of variables
+        return torch.tanh(u), log_prob
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(obs)[0])  # deterministic, for evaluation
+
+
+class TwinQ(nn.Module):
+    """Both soft Q-functions in one batched module: Q_1, Q_2 (s, a) -> [2, B]."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int = 256):
+        super().__init__()
+        dims = [obs_dim + act_dim, hidden_dim, hidden_dim, hidden_dim, 1]
+        self.layers = nn.ModuleList(EnsembleLinear(2, i, o) for i, o in zip(dims[:-1], dims[1:]))
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([obs, act], -1).expand(2, len(obs), -1)
+        for layer in self.layers[:-1]:
+            x = F.relu(layer(x))
+        return self.layers[-1](x).squeeze(-1)
+
+
+def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_optimizer, alpha_optimizer, args, target_entropy):
+    """One SAC step on a batch whose `rewards` are already labelled. Returns losses as tensors (no host sync)."""
+    alpha = log_alpha.exp().detach()
+    with torch.no_grad():
+        next_act, next_log_prob = actor.sample(batch["next_observations"])
+        next_q = qf_target(batch["next_observations"], next_act).min(0).values - alpha * next_log_prob
+        target_q = batch["rewards"] + args.gamma * (1 - batch["dones"]) * next_q
+    q = qf(batch["observations"], batch["actions"])  # [2, B]
+    qf_loss = ((q - target_q) ** 2).mean(1).sum()
+    q_optimizer.zero_grad()
+    qf_loss.backward()
+    q_optimizer.step()
+
+    act, log_prob = actor.sample(batch["observations"])
+    actor_loss = (alpha * log_prob - qf(batch["observations"], act).min(0).values).mean()
+    actor_optimizer.zero_grad()
+    actor_loss.backward()
+    actor_optimizer.step()
+
+    alpha_loss = -(log_alpha.exp() * (log_prob.detach() + target_entropy)).mean()
+    alpha_optimizer.zero_grad()
+    alpha_loss.backward()
+    alpha_optimizer.step()
+
+    with torch.no_grad():
+        for p, p_target in zip(qf.parameters(), qf_target.parameters()):
+            p_target.lerp_(p, args.tau)
+    return dict(qf_loss=qf_loss.detach(), actor_loss=actor_loss.detach(), alpha_loss=alpha_loss.detach(),
+                alpha=alpha, qf_values=q.detach().mean(), entropy=-log_prob.detach().mean())
+
+
+# ---- the reward (the upper level) ----
+class RewardNet(nn.Module):
+    """r(s, a): 3 layers of 256, a batch-norm layer, ReLU, output clamped to [-10, 10] (the paper's section 4)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int = 256):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(obs_dim + act_dim, hidden_dim), nn.BatchNorm1d(hidden_dim), nn.ReLU(),
+            nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, 1),
+        )
+
+    def forward(self, sa: torch.Tensor) -> torch.Tensor:  # [B, obs_dim + act_dim] -> [B]
+        return self.net(sa).squeeze(-1).clamp(-10, 10)
+
+
+# ---- reward loss: maximum likelihood (eq. 3) plus ranking (eq. 5, 6) as a regularizer ----
+def mixup(agent: torch.Tensor, expert: torch.Tensor, lam) -> torch.Tensor:
+    """tau_lambda = lambda * tau_A + (1 - lambda) * tau_E (section 3.2.1), states and actions alike."""
+    return lam * agent + (1 - lam) * expert
+
+
+def rank_targets(num_levels: int, k: float, beta: float) -> torch.Tensor:
+    """exp-beta targets k(alpha) = k (exp(beta alpha) - 1) / (exp(beta) - 1) at the expert's shares
+    alpha = 1 - lambda = 0, 1/(n-1), ..., 1: first 0 (the agent), last k (the expert); linear at beta = 0."""
+    alpha = torch.linspace(0, 1, num_levels, dtype=torch.float64)
+    targets = k * alpha if beta == 0 else k * torch.expm1(beta * alpha) / np.expm1(beta)
+    return targets.float()
+
+
+def ranking_loss(reward_net: RewardNet, agent_sa, agent_mask, expert_sa, expert_mask, args) -> tuple:
+    """Eq. 6: the mean over the levels agent < mixes < expert of E[(r(s, a) - k_i)^2]. A mix pairs each agent step
+    with the expert's step at the same time from the same initial state (where both are real). One forward pass
+    for all levels, so that batch norm sees them together and cannot normalize the gaps away.
+    sa [N, H, d], mask [N, H] -> (loss, agent rewards, expert rewards)"""
+    pair = agent_mask & expert_mask
+    lam = 1 - torch.linspace(0, 1, args.rank_levels, device=agent_sa.device)[1:-1, None, None]  # [levels - 2, 1, 1]
+    mixes = mixup(agent_sa[pair], expert_sa[pair], lam)  # [levels - 2, pairs, d]
+    agent, expert = agent_sa[agent_mask], expert_sa[expert_mask]
+    rewards = reward_net(torch.cat([agent, mixes.flatten(0, 1), expert]))
+    r_agent, r_mixes, r_expert = rewards.split([len(agent), mixes.shape[0] * mixes.shape[1], len(expert)])
+    targets = rank_targets(args.rank_levels, args.rank_k, args.rank_beta).to(agent_sa.device)
+    mix_losses = ((r_mixes.view(mixes.shape[:2]) - targets[1:-1, None]) ** 2).mean(1)
+    level_losses = torch.cat([((r_agent - targets[0]) ** 2).mean()[None], mix_losses, ((r_expert - targets[-1]) ** 2).mean()[None]])
+    return level_losses.mean(), r_agent, r_expert
+
+
+def reward_loss(reward_net: RewardNet, agent_sa, agent_mask, expert_sa, expert_mask, args) -> tuple:
+    """mean_A r - mean_E r (eq. 3) + rank_coef * eq. 6, from one forward pass. -> (loss, mean agent, mean expert)"""
+    loss, r_agent, r_expert = ranking_loss(reward_net, agent_sa, agent_mask, expert_sa, expert_mask, args)
+    return r_agent.mean() - r_expert.mean() + args.rank_coef * loss, r_agent.mean(), r_expert.mean()
+
+
+# ---- end of the reward loss ----
+
+
+def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps: int, patience: Optional[int], args) -> dict:
+    """`steps` gradient steps on the reward loss. With a `patience` (PAL), a random fifth of the time steps is
+    held out and the update stops once its loss, measured as the policy will see the reward (eval mode), has
+    not fallen for `patience` steps."""
+    holdout = torch.rand(agent_mask.shape, device=agent_mask.device) < (0.2 if patience is not None else 0.0)
+    best, since_best = float("inf"), 0
+    for step in range(1, steps + 1):
+        reward_net.train()
+        loss, agent_mean, expert_mean = reward_loss(reward_net, agent_sa, agent_mask & ~holdout, expert_sa, expert_mask & ~holdout, args)
+        reward_optimizer.zero_grad()
+        loss.backward()
+        reward_optimizer.step()
+        if patience is not None:
+            reward_net.eval()
+            with torch.no_grad():
+                held_out = reward_loss(reward_net, agent_sa, agent_mask & holdout, expert_sa, expert_mask & holdout, args)[0].item()
+            best, since_best = (held_out, 0) if held_out < best else (best, since_best + 1)
+            if since_best >= patience:
+                break
+    reward_net.eval()
+    return dict(reward_loss=loss.detach(), agent_mean=agent_mean.detach(), expert_mean=expert_mean.detach(), steps=step)
+
+
+# ---- evaluation in the real env (never used for training) ----
+def evaluate(actor: Actor, env_id: str, episodes: int, seed: int, device) -> np.ndarray:
+    """Returns of `episodes` deterministic episodes (tanh of the mean action), episode i reset with seed + i."""
+    env = gym.make(env_id)
+    returns = np.zeros(episodes)
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done = False
+        while not done:
+            with torch.no_grad():
+                action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0]
+            obs, reward, terminated, truncated, _ = env.step(action.cpu().numpy())
+            returns[i] += reward
+            done = terminated or truncated
+    env.close()
+    return returns
+
+
+def normalized_score(env: str, returns):
+    """D4RL's normalized score: 0 = random policy, 100 = D4RL's expert."""
+    low, high = D4RL_REF_SCORES[env]
+    return 100 * (np.asarray(returns) - low) / (high - low)
+
+
+def write_csv(path: str, rows: list) -> None:
+    """Rewrite the whole file under a temporary name, then rename: a crash never leaves a torn file."""
+    with open(path + ".tmp", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(path + ".tmp", path)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    default_h, default_coef, default_penalty = TASK_DEFAULTS[(args.env, args.dataset)]
+    args.rollout_length = args.rollout_length or default_h
+    args.penalty_coef = default_coef if args.penalty_coef is None else args.penalty_coef
+    args.penalty = args.penalty or default_penalty
+    args.reward_steps = args.reward_steps or (50 if args.leader == "pal" else 5)
+    args.eval_env_id = args.eval_env_id or ENV_IDS[args.env]
+    if args.rank_levels < 2:
+        raise SystemExit(f"error: --rank-levels {args.rank_levels}: need at least 2 levels, the agent's and the expert's")
+    run_name = f"{args.env}-{args.dataset}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.output_dir, run_name)
+    writer = SummaryWriter(run_dir)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # data D (s, a, s') and expert demonstrations tau_E; no rewards
+    env_id = ENV_IDS[args.env]
+    dataset_path = find_dataset(args.env, args.dataset, args.data_dir, args.dataset_path)
+    dataset = {k: torch.as_tensor(v, device=device) for k, v in load_dataset(dataset_path, env_id).items()}
+    obs_dim, act_dim = dataset["observations"].shape[1], dataset["actions"].shape[1]
+    expert_path = find_dataset(args.env, "expert", args.data_dir, args.expert_dataset_path)
+    expert_obs, expert_act, expert_mask = (torch.as_tensor(x, device=device) for x in load_expert_trajectories(
+        expert_path, env_id, args.num_expert_trajs, args.reward_horizon))
+    expert_sa = torch.cat([expert_obs, expert_act], -1)  # [N, H, obs_dim + act_dim]
+    print(f"data {dataset_path}: {len(dataset['observations'])} transitions; expert {expert_path}: "
+          f"{args.num_expert_trajs} trajectories, {expert_mask.sum().item()} steps used")
+
+    # Alg. 1 line 2: the world model, trained first if there is none yet
+    world_model_path = args.world_model_path or os.path.join(args.output_dir, "world_models", f"{args.env}-{args.dataset}.pt")
+    if not os.path.exists(world_model_path):
+        print(f"no world model at {world_model_path}: training one with world_model.py first")
+        command = [sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), "world_model.py"),
+                   "--env", args.env, "--dataset", args.dataset, "--data-dir", args.data_dir, "--seed", str(args.seed),
+                   "--save-path", world_model_path, "--output-dir", args.output_dir, "--cuda" if args.cuda else "--no-cuda"]
+        command += ["--dataset-path", dataset_path] if args.dataset_path else []
+        command += ["--max-epochs", str(args.world_model_max_epochs)] if args.world_model_max_epochs else []
+        if subprocess.run(command).returncode != 0:
+            raise SystemExit(f"error: world_model.py failed, so there is no world model at {world_model_path}")
+    model = load_world_model(world_model_path, args.env, obs_dim, act_dim, device)
+    done_fn = TERMINATION_FNS[args.env]
+
+    actor = Actor(obs_dim, act_dim).to(device)
+    qf = TwinQ(obs_dim, act_dim).to(device)
+    qf_target = TwinQ(obs_dim, act_dim).to(device)
+    qf_target.load_state_dict(qf.state_dict())
+    log_alpha = torch.zeros(1, device=device, requires_grad=True)
+    target_entropy = -float(act_dim)
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
+    q_optimizer = torch.optim.Adam(qf.parameters(), lr=args.q_lr)
+    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.alpha_lr)
+    reward_net = RewardNet(obs_dim, act_dim).to(device).eval()
+    reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=args.reward_lr, weight_decay=args.reward_weight_decay)
+    buffer = ModelBuffer(args.model_retain_iterations * args.rollout_batch_size * args.rollout_length, obs_dim, act_dim, device)
+    num_real = int(args.batch_size * args.real_ratio)
+    agent_history = []  # RAL's reward learns from every agent rollout so far
+    progress, start_time, sac_updates = [], time.time(), 0
+    print(f"{run_name}: h {args.rollout_length}, {args.penalty} penalty x {args.penalty_coef}, leader {args.leader}, "
+          f"{args.reward_steps} reward steps every {args.reward_every} iterations; logs in {run_dir}")
+
+    for iteration in range(1, args.iterations + 1):
+        iteration_start = time.time()
+        # Alg. 1 lines 5-6, 10: agent trajectories tau_A of the current policy from the expert initial states, and
+        # the reward step on the rankings; done first so the reward answers the newest policy (PAL's follower)
+        if (iteration - 1) % args.reward_every == 0:
+            agent = rollout(actor, model, expert_obs[:, 0], args.reward_horizon, done_fn, args.penalty)
+            agent_sa, agent_mask = torch.cat([agent["observations"], agent["actions"]], -1), agent["mask"]
+            if args.leader == "pal":  # follower: refit on the newest rollouts until the held-out loss stops falling
+                reward_info = update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask,
+                                            args.reward_steps, args.reward_patience, args)
+            else:  # leader: a few small steps on rollouts drawn from all policies so far, each paired with its expert
+                agent_history.append((agent_sa, agent_mask))
+                history_sa, history_mask = (torch.cat(x) for x in zip(*agent_history))
+                pick = torch.randint(len(history_sa), (len(expert_sa),), device=device)
+                pair = pick % len(expert_sa)  # history rows are stored expert by expert, iteration after iteration
+                reward_info = update_reward(reward_net, reward_optimizer, history_sa[pick], history_mask[pick],
+                                            expert_sa[pair], expert_mask[pair], args.reward_steps, None, args)
+        reward_time = time.time() - iteration_start
+
+        # Alg. 1 line 8 (MOPO): branch from dataset states in the model, keep the steps taken before termination
+        phase_start = time.time()
+        starts = dataset["observations"][torch.randint(len(dataset["observations"]), (args.rollout_batch_size,), device=device)]
+        branch = rollout(actor, model, starts, args.rollout_length, done_fn, args.penalty)
+        buffer.add({k: v[branch["mask"]] for k, v in branch.items() if k != "mask"})
+        rollout_time = time.time() - phase_start
+
+        # Alg. 1 lines 8-9: SAC on r(s, a) - lambda * U(s, a), rewards labelled with the current reward net
+        phase_start = time.time()
+        for _ in range(args.policy_steps):
+            real = torch.randint(len(dataset["observations"]), (num_real,), device=device)
+            fake = buffer.sample(args.batch_size - num_real)
+            batch = {k: torch.cat([dataset[k][real], fake[k]]) for k in ("observations", "actions", "next_observations")}
+            batch["dones"] = torch.cat([dataset["terminals"][real].float(), fake["dones"]])
+            with torch.no_grad():  # the dataset's transitions are real: no penalty, and never their stored rewards
+                penalties = torch.cat([torch.zeros(num_real, device=device), fake["penalties"]])
+                batch["rewards"] = reward_net(torch.cat([batch["observations"], batch["actions"]], -1)) - args.penalty_coef * penalties
+            sac_info = sac_update(batch, actor, qf, qf_target, log_alpha, actor_optimizer, q_optimizer, alpha_optimizer, args, target_entropy)
+        sac_updates += args.policy_steps
+        sac_time = time.time() - phase_start
+
+        # logging: one host sync per iteration
+        logged = {f"losses/{k}": v for k, v in sac_info.items()}
+        logged.update({"losses/reward_loss": reward_info["reward_loss"], "reward/agent_mean": reward_info["agent_mean"],
+                       "reward/expert_mean": reward_info["expert_mean"], "reward/steps": reward_info["steps"],
+                       "model/penalty_mean": branch["penalties"][branch["mask"]].mean(),
+                       "model/rollout_steps_mean": branch["mask"].float().sum(1).mean()})
+        logged = {k: float(v) for k, v in logged.items()}
+        logged.update({"charts/SPS": args.policy_steps / sac_time, "time/reward_s": reward_time,
+                       "time/rollout_s": rollout_time, "time/sac_s": sac_time})
+
+        if iteration % args.eval_every == 0 or iteration == args.iterations:
+            phase_start = time.time()
+            returns = evaluate(actor, args.eval_env_id, args.eval_episodes, args.seed, device)
+            scores = normalized_score(args.env, returns)
+            logged.update({"eval/return": returns.mean(), "eval/normalized_score": scores.mean(), "time/eval_s": time.time() - phase_start})
+            progress.append(dict(iteration=iteration, sac_updates=sac_updates, wall_time_s=round(time.time() - start_time, 2),
+                                 eval_return=returns.mean(), eval_return_std=returns.std(), normalized_score=scores.mean(),
+                                 normalized_score_std=scores.std()))
+            write_csv(os.path.join(run_dir, "progress.csv"), progress)
+        for k, v in logged.items():
+            writer.add_scalar(k, v, iteration)
+
+        seconds_per_iteration = (time.time() - start_time) / iteration
+        print(f"iter {iteration}/{args.iterations} | qf {logged['losses/qf_loss']:.3f} actor {logged['losses/actor_loss']:.2f} "
+              f"alpha {logged['losses/alpha']:.3f} | reward expert {logged['reward/expert_mean']:.2f} agent "
+              f"{logged['reward/agent_mean']:.2f} ({reward_info['steps']} steps) | penalty {logged['model/penalty_mean']:.3f}"
+              + (f" | eval {logged['eval/return']:.0f} score {logged['eval/normalized_score']:.1f}" if "eval/return" in logged else "")
+              + f" | {seconds_per_iteration:.1f} s/iter, {seconds_per_iteration * (args.iterations - iteration) / 60:.1f} min left",
+              flush=True)
+
+    checkpoint = dict(actor=actor.state_dict(), qf=qf.state_dict(), qf_target=qf_target.state_dict(), log_alpha=log_alpha.detach(),
+                      reward_net=reward_net.state_dict(), actor_optimizer=actor_optimizer.state_dict(),
+                      q_optimizer=q_optimizer.state_dict(), alpha_optimizer=alpha_optimizer.state_dict(),
+                      reward_optimizer=reward_optimizer.state_dict(), iteration=args.iterations, args=asdict(args))
+    torch.save(checkpoint, os.path.join(run_dir, "checkpoint.pt.tmp"))
+    os.replace(os.path.join(run_dir, "checkpoint.pt.tmp"), os.path.join(run_dir, "checkpoint.pt"))
+    writer.close()
+    last = progress[-1]
+    print(f"final normalized score {last['normalized_score']:.1f} +- {last['normalized_score_std']:.1f} "
+          f"(return {last['eval_return']:.1f} +- {last['eval_return_std']:.1f}, {args.eval_episodes} episodes); run in {run_dir}")

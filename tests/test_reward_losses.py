@@ -1,0 +1,123 @@
+"""The one section where the variants differ: their reward losses."""
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import load_script
+
+ml, rank, ml_rank = (load_script(name) for name in ("rankirl_ml", "rankirl_rank", "rankirl_ml_rank"))
+
+
+def fixed_trajectories(n=8, horizon=25, dim=14, seed=0):
+    """Agent and expert (s, a) of distinct distributions, with some agent branches cut short."""
+    g = torch.Generator().manual_seed(seed)
+    agent = torch.randn(n, horizon, dim, generator=g)
+    expert = torch.randn(n, horizon, dim, generator=g) + 1.5
+    agent_mask = torch.arange(horizon)[None] < torch.randint(5, horizon + 1, (n, 1), generator=g)
+    return agent, agent_mask, expert, torch.ones(n, horizon, dtype=torch.bool)
+
+
+def level_means(module, net, agent, agent_mask, expert, args):
+    pair = agent_mask
+    with torch.no_grad():
+        return [net(module.mixup(agent[pair], expert[pair], 1 - a)).mean().item() for a in np.linspace(0, 1, args.rank_levels)]
+
+
+@pytest.mark.parametrize("module", [rank, ml_rank])
+def test_the_papers_worked_example(module):
+    mixed = module.mixup(torch.tensor([0.0, 1.0]), torch.tensor([2.0, 1.0]), 0.2)
+    torch.testing.assert_close(mixed, torch.tensor([1.6, 1.0]))
+    targets = module.rank_targets(6, k=10.0, beta=0.0)  # alpha = 1 - lambda = 0.8 is the fifth of six levels
+    assert targets[4].item() == pytest.approx(0.8 * 10)
+
+
+@pytest.mark.parametrize("module", [rank, ml_rank])
+def test_exp_beta_target_family(module):
+    k = 10.0
+    for beta in (-2.0, -1.0, 0.0, 1.0):
+        t = module.rank_targets(6, k, beta)
+        assert t.shape == (6,) and t[0].item() == 0.0 and t[-1].item() == pytest.approx(k)
+        assert (torch.diff(t) > 0).all()  # monotone
+    np.testing.assert_allclose(module.rank_targets(6, k, 0.0).numpy(), k * np.linspace(0, 1, 6), rtol=1e-6)
+    np.testing.assert_allclose(module.rank_targets(6, k, 1e-7).numpy(), k * np.linspace(0, 1, 6), atol=1e-4)  # the limit
+    concave = module.rank_targets(6, k, -1.0)
+    assert (concave[1:-1] > k * torch.linspace(0, 1, 6)[1:-1]).all()  # above the chord
+    assert (torch.diff(torch.diff(concave)) < 0).all()  # shrinking increments
+    # the formula itself at alpha = 0.4
+    assert concave[2].item() == pytest.approx(k * np.expm1(-0.4) / np.expm1(-1.0), rel=1e-6)
+
+
+@pytest.mark.parametrize("beta", [0.0, -1.0])
+def test_ranking_loss_is_zero_when_the_reward_equals_the_targets(beta):
+    """Feature 0 is the expert's share: 0 for the agent, 1 for the expert, alpha for a mix; r = k(feature 0)."""
+    args = rank.Args(rank_beta=beta)
+    agent, expert = torch.zeros(3, 10, 4), torch.zeros(3, 10, 4)
+    expert[..., 0] = 1.0
+    mask = torch.ones(3, 10, dtype=torch.bool)
+    k = args.rank_k
+    reward = (lambda sa: k * sa[:, 0]) if beta == 0 else (lambda sa: k * torch.expm1(beta * sa[:, 0]) / np.expm1(beta))
+    loss, r_agent, r_expert = rank.reward_loss(reward, agent, mask, expert, mask, args)
+    assert loss.item() == pytest.approx(0.0, abs=1e-9)
+    assert r_agent.item() == 0.0 and r_expert.item() == pytest.approx(k)
+    # off by one everywhere: every level's squared error is 1
+    loss = rank.reward_loss(lambda sa: reward(sa) + 1, agent, mask, expert, mask, args)[0]
+    assert loss.item() == pytest.approx(1.0, rel=1e-5)
+
+
+@pytest.mark.parametrize("module", [rank, ml_rank])
+def test_reward_steps_lower_the_loss_and_order_the_levels(module):
+    torch.manual_seed(0)
+    agent, agent_mask, expert, expert_mask = fixed_trajectories()
+    args = module.Args()
+    net = module.RewardNet(14, 0).eval()
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
+    with torch.no_grad():
+        loss_before = rank.reward_loss(net.train(), agent, agent_mask, expert, expert_mask, args)[0].item()
+    module.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 150, None, args)
+    with torch.no_grad():
+        loss_after = rank.reward_loss(net.train(), agent, agent_mask, expert, expert_mask, args)[0].item()
+    assert loss_after < 0.2 * loss_before, (loss_before, loss_after)
+    net.eval()
+    after = level_means(module, net, agent, agent_mask, expert, args)
+    assert all(a < b for a, b in zip(after, after[1:])), after  # agent < mixes (in order) < expert
+    assert after[-1] - after[0] > 0.5 * args.rank_k
+
+
+def test_pal_update_stops_early_on_the_held_out_loss():
+    torch.manual_seed(0)
+    agent, agent_mask, expert, expert_mask = fixed_trajectories()
+    args = rank.Args()
+    net = rank.RewardNet(14, 0)
+    optimizer = torch.optim.Adam(net.parameters(), lr=3e-2)  # large steps: the held-out loss soon stops falling
+    info = rank.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 2000, 3, args)
+    assert 3 < info["steps"] < 2000
+
+
+def test_one_ml_step_raises_expert_reward_relative_to_agent():
+    torch.manual_seed(0)
+    agent, agent_mask, expert, expert_mask = fixed_trajectories()
+    args = ml.Args()
+    net = ml.RewardNet(14, 0)
+    optimizer = torch.optim.Adam(net.parameters(), lr=args.reward_lr, weight_decay=args.reward_weight_decay)
+
+    def gap():
+        with torch.no_grad():
+            _, r_agent, r_expert = ml.reward_loss(net.train(), agent, agent_mask, expert, expert_mask, args)
+        return (r_expert - r_agent).item()
+
+    before = gap()
+    info = ml.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 1, None, args)
+    assert info["steps"] == 1
+    assert gap() > before
+    assert info["reward_loss"].item() == pytest.approx(info["agent_mean"].item() - info["expert_mean"].item())
+
+
+def test_ml_plus_rank_is_the_sum():
+    agent, agent_mask, expert, expert_mask = fixed_trajectories()
+    args = ml_rank.Args(rank_coef=0.5)
+    net = lambda sa: sa[:, 0] + 0.1 * sa[:, 1]  # any fixed reward
+    ml_part = ml.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
+    rank_part = rank.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
+    total = ml_rank.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
+    assert total.item() == pytest.approx((ml_part + 0.5 * rank_part).item(), rel=1e-6)
