@@ -16,6 +16,7 @@ real gymnasium env is used for evaluation only.
 import csv
 import os
 import random
+import signal
 import subprocess
 import sys
 import time
@@ -122,6 +123,10 @@ class Args:
     """use CUDA when available"""
     output_dir: str = "runs"
     """runs are written to {output_dir}/{run_name}"""
+    save_every: int = 25
+    """iterations between checkpoints; one is also written at the end and on SIGINT / SIGTERM"""
+    resume: Optional[str] = None
+    """continue the run in this directory from its checkpoint (give the original run's flags too)"""
 
 
 # (rollout length h, penalty coefficient lambda, penalty U) from Offline ML-IRL's configs (ANCHORS.md section 2).
@@ -580,6 +585,28 @@ def write_csv(path: str, rows: list) -> None:
     os.replace(path + ".tmp", path)
 
 
+RUN_IDENTITY = ("env", "dataset", "dataset_path", "expert_dataset_path", "num_expert_trajs", "seed", "leader")
+
+
+def save_checkpoint(path: str, state: dict) -> None:
+    torch.save(state, path + ".tmp")  # a crash while writing leaves the previous checkpoint intact
+    os.replace(path + ".tmp", path)
+
+
+def load_checkpoint(path: str, args: Args) -> dict:
+    """The checkpoint of the run being resumed, after checking it is the same run: variant, env, data, seed."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: --resume: no checkpoint at {path}")
+    checkpoint = torch.load(path, map_location="cpu", weights_only=False)  # our own file: it holds RNG states
+    if checkpoint["variant"] != os.path.basename(__file__):
+        raise SystemExit(f"error: {path} is a run of {checkpoint['variant']}, not {os.path.basename(__file__)}; resume it with that script")
+    for key in RUN_IDENTITY:
+        if checkpoint["args"][key] != getattr(args, key):
+            raise SystemExit(f"error: {path} was run with --{key.replace('_', '-')} {checkpoint['args'][key]}, "
+                             f"not {getattr(args, key)}; resume with the original run's flags")
+    return checkpoint
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     default_h, default_coef, default_penalty = TASK_DEFAULTS[(args.env, args.dataset)]
@@ -591,7 +618,9 @@ if __name__ == "__main__":
     if args.rank_levels < 2:
         raise SystemExit(f"error: --rank-levels {args.rank_levels}: need at least 2 levels, the agent's and the expert's")
     run_name = f"{args.env}-{args.dataset}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join(args.output_dir, run_name)
+    run_dir = args.resume or os.path.join(args.output_dir, run_name)
+    checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
+    checkpoint = load_checkpoint(checkpoint_path, args) if args.resume else None
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
 
@@ -640,11 +669,43 @@ if __name__ == "__main__":
     buffer = ModelBuffer(args.model_retain_iterations * args.rollout_batch_size * args.rollout_length, obs_dim, act_dim, device)
     num_real = int(args.batch_size * args.real_ratio)
     agent_history = []  # RAL's reward learns from every agent rollout so far
-    progress, start_time, sac_updates = [], time.time(), 0
+    progress, start_time, sac_updates, first_iteration, last_saved = [], time.time(), 0, 1, None
+    networks = dict(actor=actor, qf=qf, qf_target=qf_target, reward_net=reward_net)
+    optimizers = dict(actor_optimizer=actor_optimizer, q_optimizer=q_optimizer, alpha_optimizer=alpha_optimizer,
+                      reward_optimizer=reward_optimizer)
+    if checkpoint is not None:  # everything the next iteration depends on, RNG states included, so it runs as unbroken
+        for name, module in {**networks, **optimizers}.items():
+            module.load_state_dict(checkpoint[name])
+        with torch.no_grad():
+            log_alpha.copy_(checkpoint["log_alpha"])
+        for k, v in checkpoint["model_buffer"].items():
+            buffer.data[k][: len(v)] = v.to(device)
+        buffer.position, buffer.size = checkpoint["model_buffer_position"], len(checkpoint["model_buffer"]["dones"])
+        agent_history = [(sa.to(device), mask.to(device)) for sa, mask in checkpoint["agent_history"]]
+        reward_info = {k: v.to(device) if torch.is_tensor(v) else v for k, v in checkpoint["reward_info"].items()}
+        progress, sac_updates, first_iteration = checkpoint["progress"], checkpoint["sac_updates"], checkpoint["iteration"] + 1
+        start_time, last_saved = time.time() - checkpoint["wall_time_s"], checkpoint["iteration"]
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        np.random.set_state(checkpoint["rng"]["numpy"])
+        random.setstate(checkpoint["rng"]["random"])
+        if device.type == "cuda":
+            torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
+        print(f"resumed {run_dir} after iteration {checkpoint['iteration']}")
+
+    stop_requests = []
+
+    def request_stop(signum, frame):
+        """Finish the iteration, checkpoint, exit; a second signal kills at once."""
+        stop_requests.append(signal.Signals(signum).name)
+        signal.signal(signum, signal.SIG_DFL)
+        print(f"{stop_requests[-1]}: stopping after this iteration (send it again to kill at once)", flush=True)
+
+    signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
     print(f"{run_name}: h {args.rollout_length}, {args.penalty} penalty x {args.penalty_coef}, leader {args.leader}, "
           f"{args.reward_steps} reward steps every {args.reward_every} iterations; logs in {run_dir}")
 
-    for iteration in range(1, args.iterations + 1):
+    for iteration in range(first_iteration, args.iterations + 1):
         iteration_start = time.time()
         # Alg. 1 lines 5-6, 10: agent trajectories tau_A of the current policy from the expert initial states, and
         # the reward step on the rankings; done first so the reward answers the newest policy (PAL's follower)
@@ -691,6 +752,13 @@ if __name__ == "__main__":
                        "model/penalty_mean": branch["penalties"][branch["mask"]].mean(),
                        "model/rollout_steps_mean": branch["mask"].float().sum(1).mean()})
         logged = {k: float(v) for k, v in logged.items()}
+        # a diverged loss or network stops the run before anything is saved, so the last checkpoint stays good
+        broken = [k for k, v in logged.items() if not np.isfinite(v)]
+        broken += [f"{name} parameters" for name, net in networks.items()
+                   if not torch.isfinite(torch.cat([p.flatten() for p in net.parameters()])).all()]
+        if broken:
+            raise SystemExit(f"error: non-finite {', '.join(broken)} at iteration {iteration}; stopped. Last good checkpoint: "
+                             + (f"{checkpoint_path} (iteration {last_saved})" if last_saved else "none yet"))
         logged.update({"charts/SPS": args.policy_steps / sac_time, "time/reward_s": reward_time,
                        "time/rollout_s": rollout_time, "time/sac_s": sac_time})
 
@@ -714,12 +782,22 @@ if __name__ == "__main__":
               + f" | {seconds_per_iteration:.1f} s/iter, {seconds_per_iteration * (args.iterations - iteration) / 60:.1f} min left",
               flush=True)
 
-    checkpoint = dict(actor=actor.state_dict(), qf=qf.state_dict(), qf_target=qf_target.state_dict(), log_alpha=log_alpha.detach(),
-                      reward_net=reward_net.state_dict(), actor_optimizer=actor_optimizer.state_dict(),
-                      q_optimizer=q_optimizer.state_dict(), alpha_optimizer=alpha_optimizer.state_dict(),
-                      reward_optimizer=reward_optimizer.state_dict(), iteration=args.iterations, args=asdict(args))
-    torch.save(checkpoint, os.path.join(run_dir, "checkpoint.pt.tmp"))
-    os.replace(os.path.join(run_dir, "checkpoint.pt.tmp"), os.path.join(run_dir, "checkpoint.pt"))
+        if stop_requests or iteration % args.save_every == 0 or iteration == args.iterations:
+            save_checkpoint(checkpoint_path, dict(
+                **{name: module.state_dict() for name, module in {**networks, **optimizers}.items()},
+                log_alpha=log_alpha.detach(), iteration=iteration, sac_updates=sac_updates, progress=progress,
+                wall_time_s=time.time() - start_time, reward_info=reward_info, agent_history=agent_history,
+                model_buffer={k: v[: buffer.size] for k, v in buffer.data.items()}, model_buffer_position=buffer.position,
+                rng=dict(torch=torch.get_rng_state(), numpy=np.random.get_state(), random=random.getstate(),
+                         cuda=torch.cuda.get_rng_state() if device.type == "cuda" else None),
+                args=asdict(args), variant=os.path.basename(__file__)))
+            last_saved = iteration
+        if stop_requests:
+            command = " ".join([os.path.basename(__file__)] + [a for a in sys.argv[1:] if a != "--resume" and a != args.resume])
+            print(f"stopped by {stop_requests[0]} after iteration {iteration}; resume with: python {command} --resume {run_dir}")
+            writer.close()
+            sys.exit(0)
+
     writer.close()
     last = progress[-1]
     print(f"final normalized score {last['normalized_score']:.1f} +- {last['normalized_score_std']:.1f} "

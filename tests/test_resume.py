@@ -1,0 +1,109 @@
+"""Long runs survive: resume is exact on CPU, signals checkpoint cleanly, divergence stops with a clear error."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from conftest import ONE_THREAD, ROOT
+
+FLAGS = ["--env", "hopper", "--policy-steps", "30", "--rollout-batch-size", "64", "--rollout-length", "5", "--eval-every", "1",
+         "--eval-episodes", "1", "--num-expert-trajs", "4", "--reward-horizon", "20", "--no-cuda"]
+
+
+@pytest.fixture(scope="module")
+def data_flags(hopper_file, hopper_expert_file, tmp_path_factory):
+    path = tmp_path_factory.mktemp("wm") / "hopper.pt"
+    subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(path),
+                    "--max-epochs", "1", "--num-members", "3", "--num-elites", "2", "--no-cuda", "--output-dir", str(path.parent)],
+                   cwd=ROOT, check=True, capture_output=True, env=ONE_THREAD)
+    return ["--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file, "--world-model-path", str(path), *FLAGS]
+
+
+def run(script, *flags):
+    return subprocess.run([sys.executable, script, *flags], cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
+
+
+def rows_without_timing(run_dir):
+    with open(os.path.join(run_dir, "progress.csv")) as f:
+        return [{k: v for k, v in row.items() if k != "wall_time_s"} for row in csv.DictReader(f)]
+
+
+def only_run_dir(root):
+    (name,) = [d for d in os.listdir(root) if d.startswith("hopper-")]
+    return os.path.join(root, name)
+
+
+@pytest.fixture(scope="module")
+def unbroken(data_flags, tmp_path_factory):
+    """The reference: 4 iterations of the RAL rank variant (RAL keeps state across iterations: the rollout history)."""
+    root = tmp_path_factory.mktemp("unbroken")
+    out = run("rankirl_rank.py", *data_flags, "--leader", "ral", "--iterations", "4", "--output-dir", str(root))
+    assert out.returncode == 0, out.stderr[-2000:]
+    return rows_without_timing(only_run_dir(root))
+
+
+def test_stopped_and_resumed_run_equals_the_unbroken_run(data_flags, unbroken, tmp_path):
+    out = run("rankirl_rank.py", *data_flags, "--leader", "ral", "--iterations", "2", "--output-dir", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-2000:]
+    run_dir = only_run_dir(tmp_path)
+    assert len(rows_without_timing(run_dir)) == 2
+    out = run("rankirl_rank.py", *data_flags, "--leader", "ral", "--iterations", "4", "--output-dir", str(tmp_path), "--resume", run_dir)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "resumed" in out.stdout
+    assert rows_without_timing(run_dir) == unbroken
+    assert len(unbroken) == 4 and float(unbroken[-1]["eval_return"]) != float(unbroken[0]["eval_return"])
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_signal_checkpoints_and_resume_continues_exactly(data_flags, unbroken, tmp_path, signum):
+    flags = [*data_flags, "--leader", "ral", "--iterations", "4", "--output-dir", str(tmp_path), "--save-every", "100"]
+    process = subprocess.Popen([sys.executable, "rankirl_rank.py", *flags], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env=ONE_THREAD)
+    for line in process.stdout:  # wait until the first iteration is done, then interrupt the second
+        if line.startswith("iter 1/4"):
+            break
+    process.send_signal(signum)
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 0 and "Traceback" not in stderr, stderr[-2000:]
+    last = stdout.strip().splitlines()[-1]
+    assert last.startswith(f"stopped by {signum.name} after iteration") and "resume with: python rankirl_rank.py" in last
+    stopped_at = int(last.split("after iteration ")[1].split(";")[0])
+    assert stopped_at < 4
+    run_dir = only_run_dir(tmp_path)
+    assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["iteration"] == stopped_at
+    command = last.split("resume with: python ")[1].split()
+    out = run(*command)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert rows_without_timing(run_dir) == unbroken
+
+
+def test_non_finite_loss_stops_with_the_last_good_checkpoint_kept(data_flags, tmp_path):
+    out = run("rankirl_ml.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-2000:]
+    run_dir = only_run_dir(tmp_path)
+    out = run("rankirl_ml.py", *data_flags, "--iterations", "4", "--output-dir", str(tmp_path), "--resume", run_dir, "--penalty-coef", "nan")
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    last = out.stderr.strip().splitlines()[-1]
+    assert "non-finite" in last and "losses/qf_loss" in last and "iteration 3" in last and "checkpoint.pt (iteration 2)" in last
+    assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["iteration"] == 2
+    assert not os.path.exists(os.path.join(run_dir, "checkpoint.pt.tmp"))
+
+
+def test_resume_refuses_another_run(data_flags, tmp_path):
+    out = run("rankirl_ml.py", *data_flags, "--iterations", "1", "--output-dir", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-2000:]
+    run_dir = only_run_dir(tmp_path)
+    for script, extra, needle in [("rankirl_rank.py", [], "run of rankirl_ml.py, not rankirl_rank.py"),
+                                  ("rankirl_ml.py", ["--dataset", "medium"], "--dataset medium-replay, not medium"),
+                                  ("rankirl_ml.py", ["--seed", "7"], "--seed 1, not 7")]:
+        out = run(script, *data_flags, *extra, "--iterations", "2", "--output-dir", str(tmp_path), "--resume", run_dir)
+        assert out.returncode != 0 and "Traceback" not in out.stderr
+        assert needle in out.stderr.strip().splitlines()[-1]
+    out = run("rankirl_ml.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path), "--resume", str(tmp_path / "nothing"))
+    assert out.returncode != 0 and "no checkpoint at" in out.stderr.strip().splitlines()[-1]
