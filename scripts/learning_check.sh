@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# The CPU learning check: collect D4RL-format data by online SAC, train the world model, run the three variants
+# with the same seed, and write OUTDIR/summary.json with scores against the collected random and expert policies.
+#
+#   bash scripts/learning_check.sh OUTDIR
+#
+# Sized for 2 CPU cores (about an hour and a half); the knobs below are environment variables, e.g.
+# ITERATIONS=20 bash scripts/learning_check.sh /tmp/check. Runs variants two at a time, one thread each.
+set -euo pipefail
+OUT=${1:?usage: scripts/learning_check.sh OUTDIR}
+ENV=${ENV:-halfcheetah}
+ENV_ID=${ENV_ID:-HalfCheetah-v4}
+SEED=${SEED:-1}
+SAC_STEPS=${SAC_STEPS:-60000}
+ITERATIONS=${ITERATIONS:-60}
+VARIANT_FLAGS=${VARIANT_FLAGS:---rollout-batch-size 10000 --rollout-length 5 --penalty max-std --penalty-coef 1.0}
+COLLECT_FLAGS=${COLLECT_FLAGS:---random-size 20000 --medium-size 50000 --expert-size 20000}
+WORLD_MODEL_FLAGS=${WORLD_MODEL_FLAGS:-}
+PYTHON=${PYTHON:-python}
+cd "$(dirname "$0")/.."
+mkdir -p "$OUT"
+export OMP_NUM_THREADS=1  # two jobs on two cores: one thread each (see README)
+start=$(date +%s)
+
+echo "== collecting $ENV_ID data ($SAC_STEPS online SAC steps)"
+[ -f "$OUT/data/${ENV}_expert-v2.hdf5" ] || $PYTHON scripts/make_dataset.py --env-id "$ENV_ID" --total-steps "$SAC_STEPS" \
+  --seed "$SEED" --data-dir "$OUT/data" $COLLECT_FLAGS > "$OUT/collect.log"
+tail -n 5 "$OUT/collect.log"
+
+echo "== world model on $ENV medium-replay"
+[ -f "$OUT/runs/world_models/$ENV-medium-replay.pt" ] || $PYTHON world_model.py --env "$ENV" --dataset medium-replay \
+  --data-dir "$OUT/data" --seed "$SEED" --no-cuda --output-dir "$OUT/runs" $WORLD_MODEL_FLAGS > "$OUT/world_model.log"
+tail -n 1 "$OUT/world_model.log"
+
+run_variant() {
+  $PYTHON "rankirl_$1.py" --env "$ENV" --dataset medium-replay --data-dir "$OUT/data" --output-dir "$OUT/runs" --seed "$SEED" \
+    --iterations "$ITERATIONS" --no-cuda $VARIANT_FLAGS > "$OUT/$1.log" 2>&1
+}
+echo "== variants: $ITERATIONS iterations each"
+run_variant rank & rank_pid=$!
+run_variant ml & ml_pid=$!
+wait $ml_pid
+run_variant ml_rank & ml_rank_pid=$!
+wait $rank_pid
+wait $ml_rank_pid
+for v in rank ml ml_rank; do tail -n 1 "$OUT/$v.log"; done
+
+minutes=$(( ($(date +%s) - start) / 60 ))
+$PYTHON - "$OUT" "$ENV" "$minutes" <<'EOF'
+import csv, glob, json, os, sys
+import h5py
+import numpy as np
+out, env, minutes = sys.argv[1], sys.argv[2], int(sys.argv[3])
+with h5py.File(os.path.join(out, "data", f"{env}_medium_replay-v2.hdf5"), "r") as f:
+    random_return, expert_return = float(f.attrs["random_return"]), float(f.attrs["expert_return"])
+    medium_replay_return = float(f.attrs["data_return"])
+summary = dict(env=env, minutes=minutes, random_return=random_return, expert_return=expert_return,
+               medium_replay_return=medium_replay_return, variants={})
+for variant in ("ml", "rank", "ml_rank"):
+    (run_dir,) = glob.glob(os.path.join(out, "runs", f"{env}-medium-replay__rankirl_{variant}__*"))
+    with open(os.path.join(run_dir, "progress.csv")) as f:
+        returns = [float(r["eval_return"]) for r in csv.DictReader(f)]
+    final = float(np.mean(returns[-3:]))  # single evaluations swing: the mean of the last three
+    summary["variants"][variant] = dict(final_return=final, final_score=100 * (final - random_return) / (expert_return - random_return),
+                                        run_dir=run_dir)
+with open(os.path.join(out, "summary.json.tmp"), "w") as f:
+    json.dump(summary, f, indent=2)
+os.replace(os.path.join(out, "summary.json.tmp"), os.path.join(out, "summary.json"))
+print(json.dumps(summary, indent=2))
+EOF
+$PYTHON scripts/plot_results.py "$OUT"/runs/$ENV-medium-replay__rankirl_* --out "$OUT/learning_curves.png" --metric eval_return

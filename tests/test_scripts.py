@@ -1,0 +1,55 @@
+"""scripts/: the plot of learning curves and the learning check's pipeline, at tiny budgets."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+from conftest import ONE_THREAD, ROOT
+
+
+def fake_run(root, env, dataset, variant, seed, scores):
+    run_dir = root / f"{env}-{dataset}__{variant}__{seed}__1700000000"
+    run_dir.mkdir(parents=True)
+    with open(run_dir / "progress.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["iteration", "sac_updates", "wall_time_s", "eval_return", "normalized_score"])
+        writer.writeheader()
+        for i, s in enumerate(scores, 1):
+            writer.writerow(dict(iteration=5 * i, sac_updates=5000 * i, wall_time_s=10 * i, eval_return=30 * s, normalized_score=s))
+    return str(run_dir)
+
+
+def test_plot_results_draws_a_png(tmp_path):
+    runs = [fake_run(tmp_path, "hopper", dataset, variant, seed, np.linspace(0, 50 + seed, 6))
+            for dataset in ("medium-replay", "medium-expert") for variant in ("rankirl_ml", "rankirl_rank") for seed in (1, 2)]
+    out = tmp_path / "fig" / "curves.png"
+    result = subprocess.run([sys.executable, "scripts/plot_results.py", *runs, "--out", str(out)], cwd=ROOT,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    assert os.listdir(out.parent) == ["curves.png"]
+    bad = subprocess.run([sys.executable, "scripts/plot_results.py", str(tmp_path), "--out", str(out)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "not a rankirl run directory" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
+    env = {**ONE_THREAD, "PYTHON": sys.executable, "ENV": "hopper", "ENV_ID": "Hopper-v4", "SAC_STEPS": "1500", "ITERATIONS": "2",
+           "COLLECT_FLAGS": "--learning-starts 500 --snapshot-every 500 --snapshot-eval-episodes 1 --random-size 600 "
+                            "--medium-size 600 --expert-size 2500",
+           "WORLD_MODEL_FLAGS": "--max-epochs 1",
+           "VARIANT_FLAGS": "--rollout-batch-size 64 --rollout-length 3 --policy-steps 5 --eval-every 1 --eval-episodes 1 "
+                            "--num-expert-trajs 3 --reward-horizon 20"}
+    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                            timeout=600, env=env)
+    assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-3000:])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["env"] == "hopper" and set(summary["variants"]) == {"ml", "rank", "ml_rank"}
+    for key in ("minutes", "random_return", "expert_return", "medium_replay_return"):
+        assert np.isfinite(summary[key]), key
+    for v in summary["variants"].values():
+        assert np.isfinite(v["final_return"]) and np.isfinite(v["final_score"])
+    assert (tmp_path / "learning_curves.png").stat().st_size > 0
