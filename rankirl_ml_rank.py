@@ -14,6 +14,7 @@ and its flag. Neither training nor the reward ever reads the dataset's rewards o
 real gymnasium env is used for evaluation only.
 """
 import csv
+import json
 import os
 import random
 import signal
@@ -457,10 +458,12 @@ def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_
     q_optimizer.step()
 
     act, log_prob = actor.sample(batch["observations"])
+    qf.requires_grad_(False)  # the actor's loss needs no critic gradients: skip computing them
     actor_loss = (alpha * log_prob - qf(batch["observations"], act).min(0).values).mean()
     actor_optimizer.zero_grad()
     actor_loss.backward()
     actor_optimizer.step()
+    qf.requires_grad_(True)
 
     alpha_loss = -(log_alpha.exp() * (log_prob.detach() + target_entropy)).mean()
     alpha_optimizer.zero_grad()
@@ -623,6 +626,9 @@ if __name__ == "__main__":
     checkpoint = load_checkpoint(checkpoint_path, args) if args.resume else None
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+    with open(os.path.join(run_dir, "args.json.tmp"), "w") as f:
+        json.dump(asdict(args), f, indent=2)
+    os.replace(os.path.join(run_dir, "args.json.tmp"), os.path.join(run_dir, "args.json"))
 
     random.seed(args.seed)
     np.random.seed(args.seed)

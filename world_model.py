@@ -216,7 +216,7 @@ def gaussian_nll(model: GaussianEnsemble, obs, act, delta) -> torch.Tensor:
 
 @torch.no_grad()
 def holdout_mse(model: GaussianEnsemble, obs, act, delta, chunk: int = 16384) -> torch.Tensor:
-    """MSE of each member's mean prediction: [E]."""
+    """Squared error of each member's mean prediction, averaged over state dims and samples: [E]."""
     errors = [((model(o, a)[0] - d) ** 2).mean(-1).sum(-1) for o, a, d in zip(obs.split(chunk), act.split(chunk), delta.split(chunk))]
     return torch.stack(errors).sum(0) / len(obs)
 

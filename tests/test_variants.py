@@ -1,6 +1,7 @@
 """What the three variant scripts share (they are line-aligned copies): each test runs on each script."""
 
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -178,6 +179,9 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["sac_updates"]) == 20
     assert all(np.isfinite(float(r["normalized_score"])) and np.isfinite(float(r["eval_return"])) for r in rows)
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
+    with open(os.path.join(run_dir, "args.json")) as f:
+        saved = json.load(f)
+    assert saved["leader"] == leader and saved["rollout_length"] == 43 and saved["penalty"] == "max-std"  # task defaults resolved
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     assert {"actor", "qf", "qf_target", "reward_net", "actor_optimizer", "q_optimizer", "alpha_optimizer", "reward_optimizer"} <= set(checkpoint)
     assert "final normalized score" in out.stdout.strip().splitlines()[-1]

@@ -137,7 +137,7 @@ def test_fit_lowers_nll_and_beats_no_change_baseline(fitted):
     test = collect_episodes("Hopper-v4", 1500, seed=123)
     obs, act, next_obs = (torch.as_tensor(np.array(x), dtype=torch.float32) for x in list(zip(*[s for e in test for s in e]))[:3])
     mse = wm.holdout_mse(model, obs, act, next_obs - obs)
-    baseline = ((next_obs - obs) ** 2).sum(-1).mean()  # "nothing changes": s' = s
+    baseline = ((next_obs - obs) ** 2).mean()  # "nothing changes": s' = s, same per-dim mean as holdout_mse
     elites = model.elites
     assert mse[elites].mean() < 0.2 * baseline, (mse[elites].mean(), baseline)
     assert len(set(elites.tolist())) == 5
