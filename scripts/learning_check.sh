@@ -32,7 +32,8 @@ echo "== world model on $ENV medium-replay"
   --data-dir "$OUT/data" --seed "$SEED" --no-cuda --output-dir "$OUT/runs" $WORLD_MODEL_FLAGS > "$OUT/world_model.log"
 tail -n 1 "$OUT/world_model.log"
 
-run_variant() {
+run_variant() {  # a variant whose log already ends in its final score is not run again
+  grep -q "^final normalized score" "$OUT/$1.log" 2>/dev/null && return
   $PYTHON "rankirl_$1.py" --env "$ENV" --dataset medium-replay --data-dir "$OUT/data" --output-dir "$OUT/runs" --seed "$SEED" \
     --iterations "$ITERATIONS" --no-cuda $VARIANT_FLAGS > "$OUT/$1.log" 2>&1
 }

@@ -53,3 +53,16 @@ def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
     for v in summary["variants"].values():
         assert np.isfinite(v["final_return"]) and np.isfinite(v["final_score"])
     assert (tmp_path / "learning_curves.png").stat().st_size > 0
+
+
+def test_benchmark_speed_writes_its_figures(tmp_path):
+    out = tmp_path / "speed.json"
+    result = subprocess.run([sys.executable, "scripts/benchmark_speed.py", "--rollout-batch-size", "500", "--rollout-length", "3",
+                             "--policy-steps", "5", "--sac-updates", "5", "--eval-episodes", "1", "--json", str(out)],
+                            cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
+    assert result.returncode == 0, result.stderr[-2000:]
+    figures = json.loads(out.read_text())
+    for key in ("sac_updates_per_s", "sac_efficiency", "rollout_efficiency", "iteration_seconds", "reward_s", "rollout_s", "sac_s", "eval_s"):
+        assert figures[key] > 0, key
+    assert figures["iteration_seconds"] == sum(figures[k] for k in ("reward_s", "rollout_s", "sac_s", "eval_s"))
+    assert "sac_efficiency" in result.stdout

@@ -1,0 +1,163 @@
+"""How fast rankirl runs here, and how close to this machine's limits: prints a table, writes JSON.
+
+    python scripts/benchmark_speed.py --device cpu --json speed.json
+
+Uses the variant script's own code (rankirl_rank.py, imported by path) on the chosen device, in one process, so
+the ratios compare like with like:
+- the ceiling: GFLOP/s of a plain fp32 matmul at the SAC layer shape (256 x 256 x 256) and of the ensemble's
+  batched matmul at the rollout shape ([elites, chunk, 200] x [elites, 200, 200]);
+- SAC: updates per second and `sac_efficiency` = the FLOP rate of those updates over the matmul ceiling;
+- rollouts: model transitions per second at `--rollout-batch-size` x h with the full penalty, and
+  `rollout_efficiency` over the batched-matmul ceiling;
+- `iteration_seconds`: one reference-setting iteration (hopper, h = 43, 50,000 starts, 1000 SAC updates, a
+  reward update, an evaluation), split by phase, on data and a world model the benchmark makes itself (random
+  hopper transitions and an untrained ensemble: the timings do not depend on what the weights are, since rollouts
+  do the same work whatever terminates and evaluation is capped by --eval-episodes of the real env).
+"""
+
+import importlib.util
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+import numpy as np
+import torch
+import tyro
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@dataclass
+class Args:
+    device: Literal["cpu", "cuda"] = "cpu"
+    """where to measure"""
+    json: Optional[str] = None
+    """write the figures to this JSON file"""
+    rollout_batch_size: int = 50_000
+    """start states per iteration (the reference setting)"""
+    rollout_length: int = 43
+    """model rollout horizon h (hopper's reference setting)"""
+    policy_steps: int = 1000
+    """SAC updates in the iteration"""
+    sac_updates: int = 200
+    """SAC updates timed for updates per second"""
+    eval_episodes: int = 10
+    """evaluation episodes in the iteration"""
+    seed: int = 1
+    """seed of torch and numpy"""
+
+
+def load_variant(name: str):
+    spec = importlib.util.spec_from_file_location(name, os.path.join(ROOT, f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def timed(fn, device, repeat: int) -> float:
+    """Seconds per call, after a warm-up call."""
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return (time.perf_counter() - start) / repeat
+
+
+def mlp_flops(dims, batch: int) -> float:
+    """Forward FLOPs of a dense stack: 2 * batch * sum(in * out)."""
+    return 2.0 * batch * sum(i * o for i, o in zip(dims[:-1], dims[1:]))
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("error: --device cuda: no CUDA device here")
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    v = load_variant("rankirl_rank")
+    obs_dim, act_dim, hidden, elites = 11, 3, 256, 5
+    results = dict(device=str(device), torch=torch.__version__, threads=torch.get_num_threads())
+
+    # the ceiling
+    a, b = torch.randn(256, 256, device=device), torch.randn(256, 256, device=device)
+    results["matmul_gflops"] = 2 * 256**3 / timed(lambda: a @ b, device, 500) / 1e9
+    chunk = min(args.rollout_batch_size, 8192)
+    x, w = torch.randn(elites, chunk, 200, device=device), torch.randn(elites, 200, 200, device=device)
+    results["ensemble_bmm_gflops"] = 2 * elites * chunk * 200 * 200 / timed(lambda: torch.bmm(x, w), device, 20) / 1e9
+
+    # SAC: FLOPs of one update, counting forward as F and a backward as 2F (1F where only input grads are needed)
+    actor, qf, qf_target = v.Actor(obs_dim, act_dim).to(device), v.TwinQ(obs_dim, act_dim).to(device), v.TwinQ(obs_dim, act_dim).to(device)
+    log_alpha = torch.zeros(1, device=device, requires_grad=True)
+    optimizers = [torch.optim.Adam(p, lr=3e-4) for p in (actor.parameters(), qf.parameters(), [log_alpha])]
+    sac_args = v.Args()
+    batch = dict(observations=torch.randn(256, obs_dim, device=device), actions=torch.rand(256, act_dim, device=device) * 2 - 1,
+                 next_observations=torch.randn(256, obs_dim, device=device), rewards=torch.randn(256, device=device),
+                 dones=torch.zeros(256, device=device))
+    f_actor = mlp_flops([obs_dim, hidden, hidden, hidden, 2 * act_dim], 256)
+    f_critic = 2 * mlp_flops([obs_dim + act_dim, hidden, hidden, hidden, 1], 256)  # both critics
+    # target (actor + target critics), critic step (fwd + bwd), actor step (actor fwd + bwd, critics fwd + input grads)
+    sac_flops = (f_actor + f_critic) + 3 * f_critic + (3 * f_actor + 2 * f_critic)
+    seconds = timed(lambda: v.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, sac_args, -float(act_dim)),
+                    device, args.sac_updates)
+    results["sac_updates_per_s"] = 1 / seconds
+    results["sac_gflops"] = sac_flops / seconds / 1e9
+    results["sac_efficiency"] = results["sac_gflops"] / results["matmul_gflops"]
+
+    # rollouts with the full penalty, on an elites-only ensemble like the variants use
+    model = v.GaussianEnsemble(obs_dim, act_dim, num_members=elites, num_elites=elites).to(device).eval().requires_grad_(False)
+    starts = torch.randn(args.rollout_batch_size, obs_dim, device=device)
+    starts[:, 0] = 1.25  # healthy hopper height: branches start alive
+    seconds = timed(lambda: v.rollout(actor, model, starts, args.rollout_length, v.hopper_done, "max-std"), device, 1)
+    transitions = args.rollout_batch_size * args.rollout_length
+    per_step = elites * mlp_flops([obs_dim + act_dim, 200, 200, 200, 200, 2 * obs_dim], 1) + mlp_flops([obs_dim, hidden, hidden, hidden, 2 * act_dim], 1)
+    results["rollout_transitions_per_s"] = transitions / seconds
+    results["rollout_gflops"] = per_step * transitions / seconds / 1e9
+    results["rollout_efficiency"] = results["rollout_gflops"] / results["ensemble_bmm_gflops"]
+
+    # one iteration, phase by phase, as the main loop runs it
+    reward_net = v.RewardNet(obs_dim, act_dim).to(device).eval()
+    reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=1e-4, weight_decay=1e-3)
+    rank_args = v.Args()
+    buffer = v.ModelBuffer(5 * transitions, obs_dim, act_dim, device)
+    expert_sa = torch.randn(10, 200, obs_dim + act_dim, device=device)
+    expert_mask = torch.ones(10, 200, dtype=torch.bool, device=device)
+    phases = {}
+    start = time.perf_counter()
+    agent = v.rollout(actor, model, expert_sa[:, 0, :obs_dim], 200, v.hopper_done, "max-std")
+    v.update_reward(reward_net, reward_optimizer, torch.cat([agent["observations"], agent["actions"]], -1), agent["mask"],
+                    expert_sa, expert_mask, 50, None, rank_args)
+    phases["reward_s"] = time.perf_counter() - start
+    start = time.perf_counter()
+    branch = v.rollout(actor, model, starts, args.rollout_length, v.hopper_done, "max-std")
+    buffer.add({k: val[branch["mask"]] for k, val in branch.items() if k != "mask"})
+    phases["rollout_s"] = time.perf_counter() - start
+    start = time.perf_counter()
+    for _ in range(args.policy_steps):
+        fake = buffer.sample(256)
+        with torch.no_grad():
+            fake["rewards"] = reward_net(torch.cat([fake["observations"], fake["actions"]], -1)) - 5.9 * fake["penalties"]
+        v.sac_update(fake, actor, qf, qf_target, log_alpha, *optimizers, sac_args, -float(act_dim))
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    phases["sac_s"] = time.perf_counter() - start
+    start = time.perf_counter()
+    v.evaluate(actor, "Hopper-v4", args.eval_episodes, args.seed, device)
+    phases["eval_s"] = time.perf_counter() - start
+    results.update(phases)
+    results["iteration_seconds"] = sum(phases.values())
+
+    width = max(len(k) for k in results)
+    for k, val in results.items():
+        print(f"{k:<{width}}  {val:.3f}" if isinstance(val, float) else f"{k:<{width}}  {val}")
+    if args.json:
+        with open(args.json + ".tmp", "w") as f:
+            json.dump(results, f, indent=2)
+        os.replace(args.json + ".tmp", args.json)
