@@ -301,7 +301,7 @@ class GaussianEnsemble(nn.Module):
         return mean, logvar
 
 
-def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device) -> GaussianEnsemble:
+def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device, dataset_path: str) -> GaussianEnsemble:
     if not os.path.isfile(path):
         raise SystemExit(f"error: {path}: no world model there; train one with world_model.py")
     try:
@@ -314,6 +314,8 @@ def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device) ->
             f"error: {path}: world model for {checkpoint['env']} (obs {config['obs_dim']}, act {config['act_dim']}), "
             f"not {env} (obs {obs_dim}, act {act_dim}); pass the right --world-model-path"
         )
+    if checkpoint.get("dataset_path", os.path.abspath(dataset_path)) != os.path.abspath(dataset_path):
+        print(f"warning: {path} was trained on {checkpoint['dataset_path']}, not on this run's {os.path.abspath(dataset_path)}")
     model = GaussianEnsemble(**config).to(device)
     model.load_state_dict(checkpoint["state_dict"])
     for layer in model.layers:  # MBPO/MOPO roll out with the elites only: drop the other members
@@ -613,13 +615,19 @@ def load_checkpoint(path: str, args: Args) -> dict:
 if __name__ == "__main__":
     args = tyro.cli(Args)
     default_h, default_coef, default_penalty = TASK_DEFAULTS[(args.env, args.dataset)]
-    args.rollout_length = args.rollout_length or default_h
+    args.rollout_length = default_h if args.rollout_length is None else args.rollout_length
     args.penalty_coef = default_coef if args.penalty_coef is None else args.penalty_coef
     args.penalty = args.penalty or default_penalty
-    args.reward_steps = args.reward_steps or (50 if args.leader == "pal" else 5)
+    args.reward_steps = (50 if args.leader == "pal" else 5) if args.reward_steps is None else args.reward_steps
     args.eval_env_id = args.eval_env_id or ENV_IDS[args.env]
     if args.rank_levels < 2:
         raise SystemExit(f"error: --rank-levels {args.rank_levels}: need at least 2 levels, the agent's and the expert's")
+    for flag in ("num_expert_trajs", "rollout_batch_size", "rollout_length", "model_retain_iterations", "iterations", "policy_steps",
+                 "batch_size", "reward_horizon", "reward_every", "reward_steps", "eval_every", "eval_episodes", "save_every"):
+        if getattr(args, flag) < 1:
+            raise SystemExit(f"error: --{flag.replace('_', '-')} {getattr(args, flag)}: must be at least 1")
+    if not 0 <= args.real_ratio < 1:
+        raise SystemExit(f"error: --real-ratio {args.real_ratio}: must be in [0, 1)")
     run_name = f"{args.env}-{args.dataset}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = args.resume or os.path.join(args.output_dir, run_name)
     checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
@@ -658,7 +666,7 @@ if __name__ == "__main__":
         command += ["--max-epochs", str(args.world_model_max_epochs)] if args.world_model_max_epochs else []
         if subprocess.run(command).returncode != 0:
             raise SystemExit(f"error: world_model.py failed, so there is no world model at {world_model_path}")
-    model = load_world_model(world_model_path, args.env, obs_dim, act_dim, device)
+    model = load_world_model(world_model_path, args.env, obs_dim, act_dim, device, dataset_path)
     done_fn = TERMINATION_FNS[args.env]
 
     actor = Actor(obs_dim, act_dim).to(device)

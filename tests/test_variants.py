@@ -214,6 +214,8 @@ def test_bad_input_gives_clean_errors(tmp_path, hopper_file, hopper_expert_file,
     other = str(tmp_path / "walker.pt")
     wm.save_world_model(other, wm.GaussianEnsemble(17, 6, hidden_dim=8), config=dict(obs_dim=17, act_dim=6, num_members=7, num_elites=5,
                         hidden_dim=8, num_layers=4), env="walker2d")
+    _clean_error(run_script("rankirl_ml", *base, "--rollout-length", "0"), "--rollout-length 0", "at least 1")
+    _clean_error(run_script("rankirl_ml", *base, "--real-ratio", "1.5"), "--real-ratio 1.5")
     base[base.index("--num-expert-trajs") + 1] = "3"
     _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path", other),
                  "walker.pt", "walker2d", "not hopper")
