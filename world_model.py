@@ -239,6 +239,7 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
         [{"params": [layer.weight], "weight_decay": wd} for layer, wd in zip(model.layers, model.WEIGHT_DECAYS)]
         + [{"params": [layer.bias for layer in model.layers] + [model.max_logvar, model.min_logvar], "weight_decay": 0.0}],
         lr=args.learning_rate,
+        fused=True,  # one kernel for all parameters
     )
     # each member trains on its own bootstrap resample of the training set, visited in its own order
     bootstrap = train[torch.randint(len(train), (num_members, len(train)), device=device)]
