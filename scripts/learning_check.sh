@@ -4,7 +4,7 @@
 #
 #   bash scripts/learning_check.sh OUTDIR
 #
-# Sized for 2 CPU cores (about an hour and a half); the knobs below are environment variables, e.g.
+# Sized for 2 CPU cores (about 100 minutes, estimated from the stage times in the README); the knobs below are environment variables, e.g.
 # ITERATIONS=20 bash scripts/learning_check.sh /tmp/check. Runs variants two at a time, one thread each; a variant whose
 # log already ends in its final score is not run again, nor are collection and world model when their files exist.
 set -euo pipefail
