@@ -63,6 +63,22 @@ def test_penalties_on_a_hand_made_ensemble(variant):
     assert abs(u.mean().item() - (4 + 4 * 2 / 3)) < 0.1  # plus the members' sample spread: E[var of 3 draws] = 2/3 sigma^2
 
 
+def test_chunked_model_step_equals_the_plain_computation(variant):
+    torch.manual_seed(0)
+    model = variant.GaussianEnsemble(11, 3, num_members=5, num_elites=5, hidden_dim=32).eval().requires_grad_(False)
+    obs, act = torch.randn(5000, 11), torch.randn(5000, 3)  # more rows than one chunk
+    torch.manual_seed(1)
+    next_obs, u = variant.model_step(model, obs, act, "max-std")
+    torch.manual_seed(1)
+    with torch.no_grad():
+        mean, logvar = model(obs, act)
+        std = torch.exp(0.5 * logvar)
+        samples = obs + mean + std * torch.randn_like(mean)
+        expected = samples[torch.randint(5, (5000,)), torch.arange(5000)]
+    torch.testing.assert_close(next_obs, expected, rtol=0, atol=1e-6)
+    torch.testing.assert_close(u, std.norm(dim=-1).amax(0), rtol=0, atol=1e-6)
+
+
 @pytest.mark.parametrize("env_name, env_id", [("hopper", "Hopper-v4"), ("walker2d", "Walker2d-v4"), ("halfcheetah", "HalfCheetah-v4")])
 def test_termination_functions_agree_with_the_real_env(variant, env_name, env_id):
     episodes = collect_episodes(env_id, 3000, seed=3, max_episode_steps=200)
