@@ -506,7 +506,7 @@ def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa,
     """`steps` gradient steps on the reward loss. With a `patience` (PAL), a random fifth of the time steps is
     held out and the update stops once its loss, measured as the policy will see the reward (eval mode), has
     not fallen for `patience` steps."""
-    holdout = torch.rand(agent_mask.shape, device=agent_mask.device) < (0.2 if patience is not None else 0.0)
+    holdout = torch.rand(agent_mask.shape, device=agent_mask.device) < 0.2 if patience is not None else torch.zeros_like(agent_mask)
     best, since_best = float("inf"), 0
     for step in range(1, steps + 1):
         reward_net.train()

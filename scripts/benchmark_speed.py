@@ -18,7 +18,6 @@ the ratios compare like with like:
 import importlib.util
 import json
 import os
-import sys
 import time
 from dataclasses import dataclass
 from typing import Literal, Optional
