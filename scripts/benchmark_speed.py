@@ -8,7 +8,7 @@ the ratios compare like with like:
   batched matmul at the rollout shape ([elites, chunk, 200] x [elites, 200, 200]);
 - SAC: updates per second and `sac_efficiency` = the FLOP rate of those updates over the matmul ceiling;
 - rollouts: model transitions per second at `--rollout-batch-size` x h with the full penalty, and
-  `rollout_efficiency` over the batched-matmul ceiling;
+  `rollout_efficiency` over the batched-matmul ceiling (fp32); the same rollouts with bf16 matmuls and their speed-up;
 - `iteration_seconds`: one reference-setting iteration (hopper, h = 43, 50,000 starts, 1000 SAC updates, a
   reward update, an evaluation), split by phase, on data and a world model the benchmark makes itself (random
   hopper transitions and an untrained ensemble: the timings do not depend on what the weights are, since rollouts
@@ -45,6 +45,8 @@ class Args:
     """SAC updates timed for updates per second"""
     eval_episodes: int = 10
     """evaluation episodes in the iteration"""
+    bf16_rollouts: bool = False
+    """run the iteration's rollouts with the variants' --bf16-rollouts (both precisions' rollout speeds are always measured)"""
     seed: int = 1
     """seed of torch and numpy"""
 
@@ -83,7 +85,7 @@ if __name__ == "__main__":
     np.random.seed(args.seed)
     v = load_variant("rankirl_rank")
     obs_dim, act_dim, hidden, elites = 11, 3, 256, 5
-    results = dict(device=str(device), torch=torch.__version__, threads=torch.get_num_threads())
+    results = dict(device=str(device), torch=torch.__version__, threads=torch.get_num_threads(), bf16_rollouts=args.bf16_rollouts)
 
     # the ceiling
     a, b = torch.randn(256, 256, device=device), torch.randn(256, 256, device=device)
@@ -120,6 +122,9 @@ if __name__ == "__main__":
     results["rollout_transitions_per_s"] = transitions / seconds
     results["rollout_gflops"] = per_step * transitions / seconds / 1e9
     results["rollout_efficiency"] = results["rollout_gflops"] / results["ensemble_bmm_gflops"]
+    seconds = timed(lambda: v.rollout(actor, model, starts, args.rollout_length, v.hopper_done, "max-std", True), device, 1)
+    results["rollout_bf16_transitions_per_s"] = transitions / seconds
+    results["rollout_bf16_speedup"] = results["rollout_bf16_transitions_per_s"] / results["rollout_transitions_per_s"]
 
     # one iteration, phase by phase, as the main loop runs it
     reward_net = v.RewardNet(obs_dim, act_dim).to(device).eval()
@@ -130,12 +135,12 @@ if __name__ == "__main__":
     expert_mask = torch.ones(10, 200, dtype=torch.bool, device=device)
     phases = {}
     start = time.perf_counter()
-    agent = v.rollout(actor, model, expert_sa[:, 0, :obs_dim], 200, v.hopper_done, "max-std")
+    agent = v.rollout(actor, model, expert_sa[:, 0, :obs_dim], 200, v.hopper_done, "max-std", args.bf16_rollouts)
     v.update_reward(reward_net, reward_optimizer, torch.cat([agent["observations"], agent["actions"]], -1), agent["mask"],
                     expert_sa, expert_mask, 50, None, rank_args)
     phases["reward_s"] = time.perf_counter() - start
     start = time.perf_counter()
-    branch = v.rollout(actor, model, starts, args.rollout_length, v.hopper_done, "max-std")
+    branch = v.rollout(actor, model, starts, args.rollout_length, v.hopper_done, "max-std", args.bf16_rollouts)
     buffer.add({k: val[branch["mask"]] for k, val in branch.items() if k != "mask"})
     phases["rollout_s"] = time.perf_counter() - start
     start = time.perf_counter()

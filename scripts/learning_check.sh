@@ -4,59 +4,71 @@
 #
 #   bash scripts/learning_check.sh OUTDIR
 #
-# Sized for 2 CPU cores (about 100 minutes, estimated from the stage times in the README); the knobs below are environment variables, e.g.
-# ITERATIONS=20 bash scripts/learning_check.sh /tmp/check. Runs variants two at a time, one thread each; a variant whose
-# log already ends in its final score is not run again, nor are collection and world model when their files exist.
+# Sized for 2 CPU cores (see the README for the measured time); the knobs below are environment variables, e.g.
+# ITERATIONS=20 bash scripts/learning_check.sh /tmp/check. The three variants run at once, one thread each. Rerunning
+# it skips finished stages: collection and world model when their files exist, a variant whose log ends in its final
+# score. Each stage's wall seconds go to OUTDIR/times/, so `minutes` counts stages done by an earlier invocation too.
 set -euo pipefail
 OUT=${1:?usage: scripts/learning_check.sh OUTDIR}
 ENV=${ENV:-halfcheetah}
 ENV_ID=${ENV_ID:-HalfCheetah-v4}
 SEED=${SEED:-1}
 SAC_STEPS=${SAC_STEPS:-60000}
-ITERATIONS=${ITERATIONS:-60}
+ITERATIONS=${ITERATIONS:-80}
 VARIANT_FLAGS=${VARIANT_FLAGS:---rollout-batch-size 10000 --rollout-length 5 --penalty max-std --penalty-coef 1.0}
 COLLECT_FLAGS=${COLLECT_FLAGS:---random-size 20000 --medium-size 50000 --expert-size 20000}
 WORLD_MODEL_FLAGS=${WORLD_MODEL_FLAGS:-}
 PYTHON=${PYTHON:-python}
 cd "$(dirname "$0")/.."
-mkdir -p "$OUT"
+mkdir -p "$OUT/times"
 export OMP_NUM_THREADS=1  # two jobs on two cores: one thread each (see README)
-start=$(date +%s)
+
+timed() {  # timed NAME COMMAND...: run it and record its wall seconds in $OUT/times/NAME
+  local name=$1 start
+  shift
+  start=$(date +%s)
+  "$@" || return  # (set -e does not reach into a function called after ||)
+  echo $(( $(date +%s) - start )) > "$OUT/times/$name"
+}
 
 echo "== collecting $ENV_ID data ($SAC_STEPS online SAC steps)"
-[ -f "$OUT/data/${ENV}_expert-v2.hdf5" ] || $PYTHON scripts/make_dataset.py --env-id "$ENV_ID" --total-steps "$SAC_STEPS" \
+[ -f "$OUT/data/${ENV}_expert-v2.hdf5" ] || timed collect $PYTHON scripts/make_dataset.py --env-id "$ENV_ID" --total-steps "$SAC_STEPS" \
   --seed "$SEED" --data-dir "$OUT/data" $COLLECT_FLAGS > "$OUT/collect.log"
 tail -n 5 "$OUT/collect.log"
 
 echo "== world model on $ENV medium-replay"
-[ -f "$OUT/runs/world_models/$ENV-medium-replay.pt" ] || $PYTHON world_model.py --env "$ENV" --dataset medium-replay \
+[ -f "$OUT/runs/world_models/$ENV-medium-replay.pt" ] || timed world_model $PYTHON world_model.py --env "$ENV" --dataset medium-replay \
   --data-dir "$OUT/data" --seed "$SEED" --no-cuda --output-dir "$OUT/runs" $WORLD_MODEL_FLAGS > "$OUT/world_model.log"
 tail -n 1 "$OUT/world_model.log"
 
 run_variant() {  # a variant whose log already ends in its final score is not run again
   grep -q "^final normalized score" "$OUT/$1.log" 2>/dev/null && return
-  $PYTHON "rankirl_$1.py" --env "$ENV" --dataset medium-replay --data-dir "$OUT/data" --output-dir "$OUT/runs" --seed "$SEED" \
+  timed "$1" $PYTHON "rankirl_$1.py" --env "$ENV" --dataset medium-replay --data-dir "$OUT/data" --output-dir "$OUT/runs" --seed "$SEED" \
     --iterations "$ITERATIONS" --no-cuda $VARIANT_FLAGS > "$OUT/$1.log" 2>&1
 }
-echo "== variants: $ITERATIONS iterations each"
-run_variant rank & rank_pid=$!
-run_variant ml & ml_pid=$!
-wait $ml_pid
-run_variant ml_rank & ml_rank_pid=$!
-wait $rank_pid
-wait $ml_rank_pid
+echo "== variants: $ITERATIONS iterations each, all three at once"
+pids=()
+for v in rank ml ml_rank; do run_variant $v & pids+=($!); done
+for pid in "${pids[@]}"; do wait "$pid"; done  # one by one, so that a failed variant fails the script
 for v in rank ml ml_rank; do tail -n 1 "$OUT/$v.log"; done
 
-minutes=$(( ($(date +%s) - start) / 60 ))
-$PYTHON - "$OUT" "$ENV" "$minutes" <<'EOF'
+$PYTHON - "$OUT" "$ENV" <<'EOF'
 import csv, glob, json, os, sys
 import h5py
 import numpy as np
-out, env, minutes = sys.argv[1], sys.argv[2], int(sys.argv[3])
+out, env = sys.argv[1], sys.argv[2]
+times = {}
+for stage in ("collect", "world_model", "rank", "ml", "ml_rank"):
+    path = os.path.join(out, "times", stage)
+    times[stage] = int(open(path).read()) / 60 if os.path.exists(path) else None  # None: made outside this script
+# the variants run at once: the stage lasts as long as the slowest
+stage_minutes = dict(collect=times["collect"], world_model=times["world_model"],
+                     variants=None if None in [times[v] for v in ("rank", "ml", "ml_rank")] else max(times[v] for v in ("rank", "ml", "ml_rank")))
+minutes = sum(stage_minutes.values()) if None not in stage_minutes.values() else None
 with h5py.File(os.path.join(out, "data", f"{env}_medium_replay-v2.hdf5"), "r") as f:
     random_return, expert_return = float(f.attrs["random_return"]), float(f.attrs["expert_return"])
     medium_replay_return = float(f.attrs["data_return"])
-summary = dict(env=env, minutes=minutes, random_return=random_return, expert_return=expert_return,
+summary = dict(env=env, minutes=minutes, stage_minutes=stage_minutes, random_return=random_return, expert_return=expert_return,
                medium_replay_return=medium_replay_return, variants={})
 for variant in ("ml", "rank", "ml_rank"):
     (run_dir,) = glob.glob(os.path.join(out, "runs", f"{env}-medium-replay__rankirl_{variant}__*"))

@@ -90,6 +90,23 @@ def test_termination_functions_agree_with_the_real_env(variant, env_name, env_id
         assert terminated.sum() > 10  # the check saw real terminations
 
 
+def test_bf16_rollouts_keep_the_penalty_within_one_percent(variant, world_model_file, hopper_file):
+    """--bf16-rollouts changes only the precision of the model's matmuls: on real states through a trained model, each
+    penalty's mean and spread stay within 1% of fp32 and the next states within a small fraction of their scale."""
+    data = variant.load_dataset(hopper_file, "Hopper-v4")
+    obs, act = torch.as_tensor(data["observations"][:3000]), torch.as_tensor(data["actions"][:3000])
+    model = variant.load_world_model(world_model_file, "hopper", 11, 3, torch.device("cpu"), hopper_file)
+    for penalty in ("max-std", "ensemble-var", "ensemble-std"):
+        torch.manual_seed(0)
+        next32, u32 = variant.model_step(model, obs, act, penalty)
+        torch.manual_seed(0)
+        next16, u16 = variant.model_step(model, obs, act, penalty, bf16=True)
+        assert next16.dtype == u16.dtype == torch.float32
+        assert abs(u16.mean() / u32.mean() - 1) < 0.01 and abs(u16.std() / u32.std() - 1) < 0.01, penalty
+        assert not torch.equal(u16, u32)  # the bf16 path did run in lower precision
+        assert ((next16 - next32).abs().mean(0) < 0.01 * next32.std(0) + 1e-3).all()
+
+
 def test_reward_output_is_clamped(variant):
     net = variant.RewardNet(11, 3).eval()
     with torch.no_grad():
