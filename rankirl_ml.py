@@ -104,7 +104,8 @@ class Args:
     reward_every: int = 1
     """iterations between reward updates"""
     reward_steps: Optional[int] = None
-    """gradient steps per reward update (default: pal 50, a cap with early stopping; ral 5, fixed)"""
+    """gradient steps per reward update (default: pal PAL_REWARD_STEPS of the reward loss, ML 10, Rank and ML + Rank
+    50, a cap with early stopping; ral 5, fixed)"""
     reward_patience: int = 3
     """pal: stop a reward update after this many steps without a lower held-out loss"""
     # evaluation and logging
@@ -496,6 +497,12 @@ class RewardNet(nn.Module):
 
 
 # ---- reward loss: maximum likelihood (eq. 3) ----
+# The ML loss is linear in r and has no minimum, so a PAL update takes a few fixed steps rather than fitting to
+# convergence: 50 steps an iteration pushed agent and expert rewards to the +-10 clamp within 10 iterations on
+# HalfCheetah, after which the policy saw a flat -9 almost everywhere (README, learning check)
+PAL_REWARD_STEPS = 10
+
+
 def reward_loss(reward_net: RewardNet, agent_sa, agent_mask, expert_sa, expert_mask, args) -> tuple:
     """Descending mean_A r - mean_E r steps along g = h(tau_E) - h(tau_A) of eq. 3 (undiscounted, as the
     reference code does). One forward pass for both, so that batch norm sees agent and expert together.
@@ -592,7 +599,7 @@ if __name__ == "__main__":
     args.rollout_length = default_h if args.rollout_length is None else args.rollout_length
     args.penalty_coef = default_coef if args.penalty_coef is None else args.penalty_coef
     args.penalty = args.penalty or default_penalty
-    args.reward_steps = (50 if args.leader == "pal" else 5) if args.reward_steps is None else args.reward_steps
+    args.reward_steps = (PAL_REWARD_STEPS if args.leader == "pal" else 5) if args.reward_steps is None else args.reward_steps
     args.eval_env_id = args.eval_env_id or ENV_IDS[args.env]
     for flag in ("num_expert_trajs", "rollout_batch_size", "rollout_length", "model_retain_iterations", "iterations", "policy_steps",
                  "batch_size", "reward_horizon", "reward_every", "reward_steps", "eval_every", "eval_episodes", "save_every"):

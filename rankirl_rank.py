@@ -104,7 +104,8 @@ class Args:
     reward_every: int = 1
     """iterations between reward updates"""
     reward_steps: Optional[int] = None
-    """gradient steps per reward update (default: pal 50, a cap with early stopping; ral 5, fixed)"""
+    """gradient steps per reward update (default: pal PAL_REWARD_STEPS of the reward loss, ML 10, Rank and ML + Rank
+    50, a cap with early stopping; ral 5, fixed)"""
     reward_patience: int = 3
     """pal: stop a reward update after this many steps without a lower held-out loss"""
     rank_k: float = 10.0
@@ -502,6 +503,10 @@ class RewardNet(nn.Module):
 
 
 # ---- reward loss: ranking with mixup rankings and exp-beta targets (eq. 5, 6) ----
+# a regression with a minimum: a PAL update fits it up to 50 steps, stopping early on the held-out loss
+PAL_REWARD_STEPS = 50
+
+
 def mixup(agent: torch.Tensor, expert: torch.Tensor, lam) -> torch.Tensor:
     """tau_lambda = lambda * tau_A + (1 - lambda) * tau_E (section 3.2.1), states and actions alike."""
     return lam * agent + (1 - lam) * expert
@@ -625,7 +630,7 @@ if __name__ == "__main__":
     args.rollout_length = default_h if args.rollout_length is None else args.rollout_length
     args.penalty_coef = default_coef if args.penalty_coef is None else args.penalty_coef
     args.penalty = args.penalty or default_penalty
-    args.reward_steps = (50 if args.leader == "pal" else 5) if args.reward_steps is None else args.reward_steps
+    args.reward_steps = (PAL_REWARD_STEPS if args.leader == "pal" else 5) if args.reward_steps is None else args.reward_steps
     args.eval_env_id = args.eval_env_id or ENV_IDS[args.env]
     if args.rank_levels < 2:
         raise SystemExit(f"error: --rank-levels {args.rank_levels}: need at least 2 levels, the agent's and the expert's")

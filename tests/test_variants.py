@@ -215,6 +215,7 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     with open(os.path.join(run_dir, "args.json")) as f:
         saved = json.load(f)
     assert saved["leader"] == leader and saved["rollout_length"] == 43 and saved["penalty"] == "max-std"  # task defaults resolved
+    assert saved["reward_steps"] == ({"rankirl_ml": 10}.get(variant.__name__, 50) if leader == "pal" else 5)  # the loss's schedule
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     assert {"actor", "qf", "qf_target", "reward_net", "actor_optimizer", "q_optimizer", "alpha_optimizer", "reward_optimizer"} <= set(checkpoint)
     assert "final normalized score" in out.stdout.strip().splitlines()[-1]
