@@ -6,8 +6,10 @@
 #
 # Sized for 2 CPU cores (see the README for the measured time); the knobs below are environment variables, e.g.
 # ITERATIONS=20 bash scripts/learning_check.sh /tmp/check. The three variants run at once, one thread each. Rerunning
-# it skips finished stages: collection and world model when their files exist, a variant whose log ends in its final
-# score. Each stage's wall seconds go to OUTDIR/times/, so `minutes` counts stages done by an earlier invocation too.
+# it skips finished stages (collection and world model when their files exist, a variant whose log ends in its final
+# score) and resumes a variant that was stopped (SIGINT / SIGTERM) from its checkpoint, to the new ITERATIONS. The
+# wall seconds of collection and world model add up in OUTDIR/times/ and each variant's in its progress.csv (kept
+# across resumes), so `minutes` counts the work of earlier invocations too.
 set -euo pipefail
 OUT=${1:?usage: scripts/learning_check.sh OUTDIR}
 ENV=${ENV:-halfcheetah}
@@ -28,7 +30,7 @@ timed() {  # timed NAME COMMAND...: run it and record its wall seconds in $OUT/t
   shift
   start=$(date +%s)
   "$@" || return  # (set -e does not reach into a function called after ||)
-  echo $(( $(date +%s) - start )) > "$OUT/times/$name"
+  echo $(( $(cat "$OUT/times/$name" 2>/dev/null || echo 0) + $(date +%s) - start )) > "$OUT/times/$name"
 }
 
 echo "== collecting $ENV_ID data ($SAC_STEPS online SAC steps)"
@@ -41,10 +43,13 @@ echo "== world model on $ENV medium-replay"
   --data-dir "$OUT/data" --seed "$SEED" --no-cuda --output-dir "$OUT/runs" $WORLD_MODEL_FLAGS > "$OUT/world_model.log"
 tail -n 1 "$OUT/world_model.log"
 
-run_variant() {  # a variant whose log already ends in its final score is not run again
+run_variant() {  # a variant whose log already ends in its final score is not run again; a stopped one resumes
   grep -q "^final normalized score" "$OUT/$1.log" 2>/dev/null && return
-  timed "$1" $PYTHON "rankirl_$1.py" --env "$ENV" --dataset medium-replay --data-dir "$OUT/data" --output-dir "$OUT/runs" --seed "$SEED" \
-    --iterations "$ITERATIONS" --no-cuda $VARIANT_FLAGS > "$OUT/$1.log" 2>&1
+  local run_dir resume=()
+  run_dir=$(ls -d "$OUT/runs/$ENV-medium-replay__rankirl_$1__"* 2>/dev/null | tail -n 1 || true)
+  [ -n "$run_dir" ] && [ -f "$run_dir/checkpoint.pt" ] && resume=(--resume "$run_dir")
+  $PYTHON "rankirl_$1.py" --env "$ENV" --dataset medium-replay --data-dir "$OUT/data" --output-dir "$OUT/runs" --seed "$SEED" \
+    --iterations "$ITERATIONS" --no-cuda $VARIANT_FLAGS "${resume[@]}" >> "$OUT/$1.log" 2>&1
 }
 echo "== variants: $ITERATIONS iterations each, all three at once"
 pids=()
@@ -58,22 +63,25 @@ import h5py
 import numpy as np
 out, env = sys.argv[1], sys.argv[2]
 times = {}
-for stage in ("collect", "world_model", "rank", "ml", "ml_rank"):
+for stage in ("collect", "world_model"):
     path = os.path.join(out, "times", stage)
     times[stage] = int(open(path).read()) / 60 if os.path.exists(path) else None  # None: made outside this script
-# the variants run at once: the stage lasts as long as the slowest
-stage_minutes = dict(collect=times["collect"], world_model=times["world_model"],
-                     variants=None if None in [times[v] for v in ("rank", "ml", "ml_rank")] else max(times[v] for v in ("rank", "ml", "ml_rank")))
+runs, variant_minutes = {}, []
+for variant in ("ml", "rank", "ml_rank"):
+    runs[variant] = sorted(glob.glob(os.path.join(out, "runs", f"{env}-medium-replay__rankirl_{variant}__*")))[-1]  # the newest
+    with open(os.path.join(runs[variant], "progress.csv")) as f:
+        runs[variant] = (runs[variant], list(csv.DictReader(f)))
+    variant_minutes.append(float(runs[variant][1][-1]["wall_time_s"]) / 60)  # the run's own clock, across resumes
+# the variants run at once: that stage lasts as long as the slowest
+stage_minutes = dict(collect=times["collect"], world_model=times["world_model"], variants=max(variant_minutes))
 minutes = sum(stage_minutes.values()) if None not in stage_minutes.values() else None
 with h5py.File(os.path.join(out, "data", f"{env}_medium_replay-v2.hdf5"), "r") as f:
     random_return, expert_return = float(f.attrs["random_return"]), float(f.attrs["expert_return"])
     medium_replay_return = float(f.attrs["data_return"])
 summary = dict(env=env, minutes=minutes, stage_minutes=stage_minutes, random_return=random_return, expert_return=expert_return,
                medium_replay_return=medium_replay_return, variants={})
-for variant in ("ml", "rank", "ml_rank"):
-    (run_dir,) = glob.glob(os.path.join(out, "runs", f"{env}-medium-replay__rankirl_{variant}__*"))
-    with open(os.path.join(run_dir, "progress.csv")) as f:
-        returns = [float(r["eval_return"]) for r in csv.DictReader(f)]
+for variant, (run_dir, rows) in runs.items():
+    returns = [float(r["eval_return"]) for r in rows]
     final = float(np.mean(returns[-3:]))  # single evaluations swing: the mean of the last three
     summary["variants"][variant] = dict(final_return=final, final_score=100 * (final - random_return) / (expert_return - random_return),
                                         run_dir=run_dir)

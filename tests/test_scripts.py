@@ -52,7 +52,24 @@ def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
         assert np.isfinite(summary[key]), key
     for v in summary["variants"].values():
         assert np.isfinite(v["final_return"]) and np.isfinite(v["final_score"])
+    assert summary["minutes"] == sum(summary["stage_minutes"].values()) > 0
     assert (tmp_path / "learning_curves.png").stat().st_size > 0
+
+    # a rerun skips what is finished and resumes a stopped variant (here: one whose log lost its final line) to the
+    # new ITERATIONS from its checkpoint, in the same run directory
+    log = tmp_path / "rank.log"
+    log.write_text("".join(line for line in log.read_text().splitlines(True) if not line.startswith("final normalized score")))
+    collect_seconds = (tmp_path / "times" / "collect").read_text()
+    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                            timeout=600, env={**env, "ITERATIONS": "3"})
+    assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-3000:])
+    assert "resumed" in log.read_text() and log.read_text().splitlines()[-1].startswith("final normalized score")
+    again = json.loads((tmp_path / "summary.json").read_text())
+    assert again["variants"]["rank"]["run_dir"] == summary["variants"]["rank"]["run_dir"]
+    with open(os.path.join(again["variants"]["rank"]["run_dir"], "progress.csv")) as f:
+        assert [int(r["iteration"]) for r in csv.DictReader(f)] == [1, 2, 3]
+    assert again["variants"]["ml"] == summary["variants"]["ml"]  # finished: not run again
+    assert (tmp_path / "times" / "collect").read_text() == collect_seconds
 
 
 def test_benchmark_speed_writes_its_figures(tmp_path):
