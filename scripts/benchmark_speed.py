@@ -12,7 +12,8 @@ the ratios compare like with like:
 - `iteration_seconds`: one reference-setting iteration (hopper, h = 43, 50,000 starts, 1000 SAC updates, a
   reward update, an evaluation), split by phase, on data and a world model the benchmark makes itself (random
   hopper transitions and an untrained ensemble: the timings do not depend on what the weights are, since rollouts
-  do the same work whatever terminates and evaluation is capped by --eval-episodes of the real env).
+  do the same work whatever terminates and evaluation is capped by --eval-episodes of the real env);
+- `rollout_floor_s`, `sac_floor_s`: the two big phases' FLOPs at the fp32 ceilings, the fastest they could be here.
 """
 
 import importlib.util
@@ -47,6 +48,9 @@ class Args:
     """evaluation episodes in the iteration"""
     bf16_rollouts: bool = False
     """run the iteration's rollouts with the variants' --bf16-rollouts (both precisions' rollout speeds are always measured)"""
+    repeats: int = 2
+    """timings of SAC and of the rollouts repeated this often, fp32 and bf16 interleaved, and the best kept: on a
+    shared machine the hypervisor's steal comes and goes"""
     seed: int = 1
     """seed of torch and numpy"""
 
@@ -58,9 +62,10 @@ def load_variant(name: str):
     return module
 
 
-def timed(fn, device, repeat: int) -> float:
+def timed(fn, device, repeat: int, warmup: bool = True) -> float:
     """Seconds per call, after a warm-up call."""
-    fn()
+    if warmup:
+        fn()
     if device.type == "cuda":
         torch.cuda.synchronize()
     start = time.perf_counter()
@@ -106,8 +111,8 @@ if __name__ == "__main__":
     f_critic = 2 * mlp_flops([obs_dim + act_dim, hidden, hidden, hidden, 1], 256)  # both critics
     # target (actor + target critics), critic step (fwd + bwd), actor step (actor fwd + bwd, critics fwd + input grads)
     sac_flops = (f_actor + f_critic) + 3 * f_critic + (3 * f_actor + 2 * f_critic)
-    seconds = timed(lambda: v.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, sac_args, -float(act_dim)),
-                    device, args.sac_updates)
+    seconds = min(timed(lambda: v.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, sac_args, -float(act_dim)),
+                        device, args.sac_updates) for _ in range(args.repeats))
     results["sac_updates_per_s"] = 1 / seconds
     results["sac_gflops"] = sac_flops / seconds / 1e9
     results["sac_efficiency"] = results["sac_gflops"] / results["matmul_gflops"]
@@ -116,14 +121,18 @@ if __name__ == "__main__":
     model = v.GaussianEnsemble(obs_dim, act_dim, num_members=elites, num_elites=elites).to(device).eval().requires_grad_(False)
     starts = torch.randn(args.rollout_batch_size, obs_dim, device=device)
     starts[:, 0] = 1.25  # healthy hopper height: branches start alive
-    seconds = timed(lambda: v.rollout(actor, model, starts, args.rollout_length, v.hopper_done, "max-std"), device, 1)
+    seconds = {False: [], True: []}
+    v.rollout(actor, model, starts[:2048], args.rollout_length, v.hopper_done, "max-std")  # warm-up
+    for _ in range(args.repeats):
+        for bf16 in (False, True):
+            seconds[bf16].append(timed(lambda: v.rollout(actor, model, starts, args.rollout_length, v.hopper_done, "max-std", bf16),
+                                       device, 1, warmup=False))
     transitions = args.rollout_batch_size * args.rollout_length
     per_step = elites * mlp_flops([obs_dim + act_dim, 200, 200, 200, 200, 2 * obs_dim], 1) + mlp_flops([obs_dim, hidden, hidden, hidden, 2 * act_dim], 1)
-    results["rollout_transitions_per_s"] = transitions / seconds
-    results["rollout_gflops"] = per_step * transitions / seconds / 1e9
+    results["rollout_transitions_per_s"] = transitions / min(seconds[False])
+    results["rollout_gflops"] = per_step * results["rollout_transitions_per_s"] / 1e9
     results["rollout_efficiency"] = results["rollout_gflops"] / results["ensemble_bmm_gflops"]
-    seconds = timed(lambda: v.rollout(actor, model, starts, args.rollout_length, v.hopper_done, "max-std", True), device, 1)
-    results["rollout_bf16_transitions_per_s"] = transitions / seconds
+    results["rollout_bf16_transitions_per_s"] = transitions / min(seconds[True])
     results["rollout_bf16_speedup"] = results["rollout_bf16_transitions_per_s"] / results["rollout_transitions_per_s"]
 
     # one iteration, phase by phase, as the main loop runs it
@@ -157,6 +166,9 @@ if __name__ == "__main__":
     phases["eval_s"] = time.perf_counter() - start
     results.update(phases)
     results["iteration_seconds"] = sum(phases.values())
+    # what the two big phases would take at the fp32 ceilings: the iteration's floor on this device in fp32
+    results["rollout_floor_s"] = per_step * transitions / (results["ensemble_bmm_gflops"] * 1e9)
+    results["sac_floor_s"] = args.policy_steps * sac_flops / (results["matmul_gflops"] * 1e9)
 
     width = max(len(k) for k in results)
     for k, val in results.items():

@@ -80,7 +80,7 @@ def test_benchmark_speed_writes_its_figures(tmp_path):
     assert result.returncode == 0, result.stderr[-2000:]
     figures = json.loads(out.read_text())
     for key in ("sac_updates_per_s", "sac_efficiency", "rollout_efficiency", "rollout_bf16_speedup", "iteration_seconds", "reward_s",
-                "rollout_s", "sac_s", "eval_s"):
+                "rollout_s", "sac_s", "eval_s", "rollout_floor_s", "sac_floor_s"):
         assert figures[key] > 0, key
     assert figures["iteration_seconds"] == sum(figures[k] for k in ("reward_s", "rollout_s", "sac_s", "eval_s"))
     assert "sac_efficiency" in result.stdout

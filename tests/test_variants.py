@@ -107,6 +107,24 @@ def test_bf16_rollouts_keep_the_penalty_within_one_percent(variant, world_model_
         assert ((next16 - next32).abs().mean(0) < 0.01 * next32.std(0) + 1e-3).all()
 
 
+def test_bf16_rollouts_keep_actions_and_penalties_close_to_fp32(variant, world_model_file, hopper_file):
+    """Under --bf16-rollouts the actor's matmuls run in bf16 too: over a whole rollout from real states, the first
+    actions (same noise) stay within 0.02 of fp32's and the penalty's mean within 1%."""
+    data = variant.load_dataset(hopper_file, "Hopper-v4")
+    obs = torch.as_tensor(data["observations"][:3000])
+    model = variant.load_world_model(world_model_file, "hopper", 11, 3, torch.device("cpu"), hopper_file)
+    torch.manual_seed(0)
+    actor = variant.Actor(11, 3)
+    runs = {}
+    for bf16 in (False, True):
+        torch.manual_seed(1)
+        runs[bf16] = variant.rollout(actor, model, obs, 5, variant.hopper_done, "max-std", bf16)
+    first32, first16 = runs[False]["actions"][:, 0], runs[True]["actions"][:, 0]
+    assert (first16 - first32).abs().max() < 0.02 and not torch.equal(first16, first32)
+    u32, u16 = (run["penalties"][run["mask"]] for run in (runs[False], runs[True]))
+    assert abs(u16.mean() / u32.mean() - 1) < 0.01
+
+
 def test_reward_output_is_clamped(variant):
     net = variant.RewardNet(11, 3).eval()
     with torch.no_grad():
