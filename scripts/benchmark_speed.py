@@ -19,6 +19,7 @@ the ratios compare like with like:
 import importlib.util
 import json
 import os
+import platform
 import time
 from dataclasses import dataclass
 from typing import Literal, Optional
@@ -76,6 +77,15 @@ def timed(fn, device, repeat: int, warmup: bool = True) -> float:
     return (time.perf_counter() - start) / repeat
 
 
+def cpu_model() -> str:
+    """The CPU's model name: speeds (and, through the math libraries' code paths, float results) depend on it."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or "unknown"
+
+
 def mlp_flops(dims, batch: int) -> float:
     """Forward FLOPs of a dense stack: 2 * batch * sum(in * out)."""
     return 2.0 * batch * sum(i * o for i, o in zip(dims[:-1], dims[1:]))
@@ -90,7 +100,10 @@ if __name__ == "__main__":
     np.random.seed(args.seed)
     v = load_variant("rankirl_rank")
     obs_dim, act_dim, hidden, elites = 11, 3, 256, 5
-    results = dict(device=str(device), torch=torch.__version__, threads=torch.get_num_threads(), bf16_rollouts=args.bf16_rollouts)
+    results = dict(device=str(device), cpu=cpu_model(), torch=torch.__version__, threads=torch.get_num_threads(),
+                   bf16_rollouts=args.bf16_rollouts)
+    if device.type == "cuda":
+        results["gpu"] = torch.cuda.get_device_name()
 
     # the ceiling
     a, b = torch.randn(256, 256, device=device), torch.randn(256, 256, device=device)

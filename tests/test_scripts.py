@@ -83,4 +83,4 @@ def test_benchmark_speed_writes_its_figures(tmp_path):
                 "rollout_s", "sac_s", "eval_s", "rollout_floor_s", "sac_floor_s"):
         assert figures[key] > 0, key
     assert figures["iteration_seconds"] == sum(figures[k] for k in ("reward_s", "rollout_s", "sac_s", "eval_s"))
-    assert "sac_efficiency" in result.stdout
+    assert "sac_efficiency" in result.stdout and figures["cpu"]
