@@ -6,6 +6,8 @@ Each RUN_DIR is a directory a variant wrote (`{env}-{dataset}__{variant}__{seed}
 panel per env compares the variants (the paper's figure 2); when the runs cover more than one dataset (world
 models trained on medium-replay and on medium-expert), a second row of panels compares the datasets per variant
 (the paper's figure 1: more coverage, better policies). `--metric eval_return` plots raw returns instead.
+It also prints each run's final value (the mean of its last three evaluations: single evaluations swing) and
+their mean +- std over seeds per env, dataset and variant.
 """
 
 import csv
@@ -33,7 +35,7 @@ class Args:
 
 
 def read_run(run_dir: str, metric: str):
-    """(env, dataset, variant, iterations, values) of one run directory."""
+    """(env, dataset, variant, iterations, values, seed) of one run directory."""
     name = os.path.basename(os.path.normpath(run_dir))
     parts = name.split("__")
     path = os.path.join(run_dir, "progress.csv")
@@ -44,7 +46,8 @@ def read_run(run_dir: str, metric: str):
         rows = list(csv.DictReader(f))
     if not rows or metric not in rows[0]:
         raise SystemExit(f"error: {path}: no rows with a {metric} column")
-    return env, dataset, parts[1], np.array([int(r["iteration"]) for r in rows]), np.array([float(r[metric]) for r in rows])
+    iterations, values = np.array([int(r["iteration"]) for r in rows]), np.array([float(r[metric]) for r in rows])
+    return env, dataset, parts[1], iterations, values, parts[2]
 
 
 def mean_std(curves):
@@ -74,7 +77,7 @@ if __name__ == "__main__":
     fig, axes = plt.subplots(rows, len(envs), figsize=(6 * len(envs), 4 * rows), squeeze=False)
     for column, env in enumerate(envs):
         by_variant, by_dataset = defaultdict(list), defaultdict(list)
-        for run_env, dataset, variant, iterations, values in runs:
+        for run_env, dataset, variant, iterations, values, _ in runs:
             if run_env == env:
                 by_variant[f"{variant}, {dataset}" if rows > 1 else variant].append((iterations, values))
                 by_dataset[f"{dataset} model, {variant}"].append((iterations, values))
@@ -86,3 +89,10 @@ if __name__ == "__main__":
     fig.savefig(args.out + ".tmp.png", dpi=120)
     os.replace(args.out + ".tmp.png", args.out)
     print(f"wrote {args.out} from {len(runs)} runs")
+    finals = defaultdict(list)
+    for env, dataset, variant, _, values, seed in runs:
+        finals[env, dataset, variant].append((seed, values[-3:].mean()))
+    for (env, dataset, variant), seeds in sorted(finals.items()):
+        per_seed = ", ".join(f"{value:.1f} (seed {seed})" for seed, value in seeds)
+        values = np.array([value for _, value in seeds])
+        print(f"{env} {dataset} {variant}: final {args.metric} {per_seed}; mean {values.mean():.1f} +- {values.std():.1f}")

@@ -31,6 +31,8 @@ def test_plot_results_draws_a_png(tmp_path):
     assert result.returncode == 0, result.stderr
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
     assert os.listdir(out.parent) == ["curves.png"]
+    # the final value is the mean of the last three evaluations, here 40.8 and 41.6
+    assert "hopper medium-replay rankirl_rank: final normalized_score 40.8 (seed 1), 41.6 (seed 2); mean 41.2 +- 0.4" in result.stdout
     bad = subprocess.run([sys.executable, "scripts/plot_results.py", str(tmp_path), "--out", str(out)], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "not a rankirl run directory" in bad.stderr and "Traceback" not in bad.stderr
