@@ -107,10 +107,10 @@ if __name__ == "__main__":
 
     # the ceiling
     a, b = torch.randn(256, 256, device=device), torch.randn(256, 256, device=device)
-    results["matmul_gflops"] = 2 * 256**3 / timed(lambda: a @ b, device, 500) / 1e9
+    results["matmul_gflops"] = 2 * 256**3 / timed(lambda: a @ b, device, 5000) / 1e9
     chunk = min(args.rollout_batch_size, 2048)  # model_step runs the ensemble in chunks of 2048 rows
     x, w = torch.randn(elites, chunk, 200, device=device), torch.randn(elites, 200, 200, device=device)
-    results["ensemble_bmm_gflops"] = 2 * elites * chunk * 200 * 200 / timed(lambda: torch.bmm(x, w), device, 20) / 1e9
+    results["ensemble_bmm_gflops"] = 2 * elites * chunk * 200 * 200 / timed(lambda: torch.bmm(x, w), device, 500) / 1e9
 
     # SAC: FLOPs of one update, counting forward as F and a backward as 2F (1F where only input grads are needed)
     actor, qf, qf_target = v.Actor(obs_dim, act_dim).to(device), v.TwinQ(obs_dim, act_dim).to(device), v.TwinQ(obs_dim, act_dim).to(device)
