@@ -70,7 +70,7 @@ class Args:
     """start states drawn from the dataset for model rollouts, each iteration"""
     bf16_rollouts: bool = False
     """run the world model's and the actor's matmuls in bfloat16 during rollouts (autocast): faster rollouts on
-    CPUs with AMX and on GPUs; the penalty statistics stay within 1% of fp32 (tests/test_variants.py)"""
+    CPUs with bf16 matmul units (AMX, AVX-512 BF16) and on GPUs; the penalty statistics stay within 1% of fp32 (tests/test_variants.py)"""
     model_retain_iterations: int = 5
     """the model buffer keeps the rollouts of this many iterations"""
     real_ratio: float = 0.05

@@ -64,7 +64,7 @@ def load_variant(name: str):
 
 
 def timed(fn, device, repeat: int, warmup: bool = True) -> float:
-    """Seconds per call, after a warm-up call."""
+    """Seconds per call, after a warm-up call unless the caller has warmed up."""
     if warmup:
         fn()
     if device.type == "cuda":
@@ -135,7 +135,8 @@ if __name__ == "__main__":
     starts = torch.randn(args.rollout_batch_size, obs_dim, device=device)
     starts[:, 0] = 1.25  # healthy hopper height: branches start alive
     seconds = {False: [], True: []}
-    v.rollout(actor, model, starts[:2048], args.rollout_length, v.hopper_done, "max-std")  # warm-up
+    for bf16 in (False, True):  # warm-up, both precisions
+        v.rollout(actor, model, starts[:2048], args.rollout_length, v.hopper_done, "max-std", bf16)
     for _ in range(args.repeats):
         for bf16 in (False, True):
             seconds[bf16].append(timed(lambda: v.rollout(actor, model, starts, args.rollout_length, v.hopper_done, "max-std", bf16),

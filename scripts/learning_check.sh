@@ -66,14 +66,14 @@ times = {}
 for stage in ("collect", "world_model"):
     path = os.path.join(out, "times", stage)
     times[stage] = int(open(path).read()) / 60 if os.path.exists(path) else None  # None: made outside this script
-runs, variant_minutes = {}, []
+runs = {}
 for variant in ("ml", "rank", "ml_rank"):
-    runs[variant] = sorted(glob.glob(os.path.join(out, "runs", f"{env}-medium-replay__rankirl_{variant}__*")))[-1]  # the newest
-    with open(os.path.join(runs[variant], "progress.csv")) as f:
-        runs[variant] = (runs[variant], list(csv.DictReader(f)))
-    variant_minutes.append(float(runs[variant][1][-1]["wall_time_s"]) / 60)  # the run's own clock, across resumes
-# the variants run at once: that stage lasts as long as the slowest
-stage_minutes = dict(collect=times["collect"], world_model=times["world_model"], variants=max(variant_minutes))
+    run_dir = sorted(glob.glob(os.path.join(out, "runs", f"{env}-medium-replay__rankirl_{variant}__*")))[-1]  # the newest
+    with open(os.path.join(run_dir, "progress.csv")) as f:
+        runs[variant] = (run_dir, list(csv.DictReader(f)))
+# the variants run at once: that stage lasts as long as the slowest, by each run's own clock (kept across resumes)
+stage_minutes = dict(collect=times["collect"], world_model=times["world_model"],
+                     variants=max(float(rows[-1]["wall_time_s"]) / 60 for _, rows in runs.values()))
 minutes = sum(stage_minutes.values()) if None not in stage_minutes.values() else None
 with h5py.File(os.path.join(out, "data", f"{env}_medium_replay-v2.hdf5"), "r") as f:
     random_return, expert_return = float(f.attrs["random_return"]), float(f.attrs["expert_return"])

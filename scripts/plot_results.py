@@ -94,5 +94,5 @@ if __name__ == "__main__":
         finals[env, dataset, variant].append((seed, values[-3:].mean()))
     for (env, dataset, variant), seeds in sorted(finals.items()):
         per_seed = ", ".join(f"{value:.1f} (seed {seed})" for seed, value in seeds)
-        values = np.array([value for _, value in seeds])
-        print(f"{env} {dataset} {variant}: final {args.metric} {per_seed}; mean {values.mean():.1f} +- {values.std():.1f}")
+        over_seeds = np.array([value for _, value in seeds])
+        print(f"{env} {dataset} {variant}: final {args.metric} {per_seed}; mean {over_seeds.mean():.1f} +- {over_seeds.std():.1f}")
