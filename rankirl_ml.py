@@ -75,6 +75,10 @@ class Args:
     """the model buffer keeps the rollouts of this many iterations"""
     real_ratio: float = 0.05
     """fraction of each SAC batch drawn from the dataset instead of model rollouts"""
+    expert_start_ratio: float = 0.0
+    """fraction of the rollout start states drawn from the expert demonstrations' states instead of D (0: from D only,
+    as MOPO and Offline ML-IRL do); the expert's states are where the policy must act well, and medium-replay data
+    rarely reaches them"""
     # SAC
     iterations: int = 1000
     """iterations of Algorithm 1"""
@@ -108,6 +112,9 @@ class Args:
     50, a cap with early stopping; ral 5, fixed)"""
     reward_patience: int = 3
     """pal: stop a reward update after this many steps without a lower held-out loss"""
+    reward_l2: float = 0.0
+    """c in the ML loss's c * mean(r^2) over agent and expert samples: gives the linear loss a minimum, at agent
+    -1/(2c) and expert +1/(2c), so the reward cannot drift to the clamp"""
     # evaluation and logging
     eval_every: int = 5
     """iterations between evaluations in the real env"""
@@ -509,8 +516,9 @@ def reward_loss(reward_net: RewardNet, agent_sa, agent_mask, expert_sa, expert_m
     reference code does). One forward pass for both, so that batch norm sees agent and expert together.
     sa [N, H, d], mask [N, H] -> (loss, mean agent reward, mean expert reward)"""
     agent, expert = agent_sa[agent_mask], expert_sa[expert_mask]
-    r_agent, r_expert = reward_net(torch.cat([agent, expert])).split([len(agent), len(expert)])
-    return r_agent.mean() - r_expert.mean(), r_agent.mean(), r_expert.mean()
+    rewards = reward_net(torch.cat([agent, expert]))
+    r_agent, r_expert = rewards.split([len(agent), len(expert)])
+    return r_agent.mean() - r_expert.mean() + args.reward_l2 * rewards.pow(2).mean(), r_agent.mean(), r_expert.mean()
 
 
 # ---- end of the reward loss ----
@@ -606,8 +614,9 @@ if __name__ == "__main__":
                  "batch_size", "reward_horizon", "reward_every", "reward_steps", "eval_every", "eval_episodes", "save_every"):
         if getattr(args, flag) < 1:
             raise SystemExit(f"error: --{flag.replace('_', '-')} {getattr(args, flag)}: must be at least 1")
-    if not 0 <= args.real_ratio < 1:
-        raise SystemExit(f"error: --real-ratio {args.real_ratio}: must be in [0, 1)")
+    for flag in ("real_ratio", "expert_start_ratio"):
+        if not 0 <= getattr(args, flag) < 1:
+            raise SystemExit(f"error: --{flag.replace('_', '-')} {getattr(args, flag)}: must be in [0, 1)")
     run_name = f"{args.env}-{args.dataset}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = args.resume or os.path.join(args.output_dir, run_name)
     checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
@@ -663,6 +672,7 @@ if __name__ == "__main__":
     reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=args.reward_lr, weight_decay=args.reward_weight_decay, fused=True)
     buffer = ModelBuffer(args.model_retain_iterations * args.rollout_batch_size * args.rollout_length, obs_dim, act_dim, device)
     num_real = int(args.batch_size * args.real_ratio)
+    expert_states, num_expert_starts = expert_obs[expert_mask], int(args.rollout_batch_size * args.expert_start_ratio)
     agent_history = []  # RAL's reward learns from every agent rollout so far
     progress, start_time, sac_updates, first_iteration, last_saved = [], time.time(), 0, 1, None
     networks = dict(actor=actor, qf=qf, qf_target=qf_target, reward_net=reward_net)
@@ -719,9 +729,12 @@ if __name__ == "__main__":
                                             expert_sa[pair], expert_mask[pair], args.reward_steps, None, args)
         reward_time = time.time() - iteration_start
 
-        # Alg. 1 line 8 (MOPO): branch from dataset states in the model, keep the steps taken before termination
+        # Alg. 1 line 8 (MOPO): branch from dataset states (and expert states, if asked) in the model, keep the steps
+        # taken before termination
         phase_start = time.time()
-        starts = dataset["observations"][torch.randint(len(dataset["observations"]), (args.rollout_batch_size,), device=device)]
+        starts = dataset["observations"][torch.randint(len(dataset["observations"]), (args.rollout_batch_size - num_expert_starts,), device=device)]
+        if num_expert_starts:
+            starts = torch.cat([starts, expert_states[torch.randint(len(expert_states), (num_expert_starts,), device=device)]])
         branch = rollout(actor, model, starts, args.rollout_length, done_fn, args.penalty, args.bf16_rollouts)
         buffer.add({k: v[branch["mask"]] for k, v in branch.items() if k != "mask"})
         rollout_time = time.time() - phase_start
