@@ -113,8 +113,8 @@ class Args:
     reward_patience: int = 3
     """pal: stop a reward update after this many steps without a lower held-out loss"""
     reward_l2: float = 0.0
-    """c in the ML loss's c * mean(r^2) over agent and expert samples: gives the linear loss a minimum, at agent
-    -1/(2c) and expert +1/(2c), so the reward cannot drift to the clamp"""
+    """c in the ML loss's c * (mean_A r^2 + mean_E r^2): gives the linear loss a minimum, at agent -1/(2c) and
+    expert +1/(2c), so the reward cannot drift to the clamp"""
     # evaluation and logging
     eval_every: int = 5
     """iterations between evaluations in the real env"""
@@ -516,9 +516,9 @@ def reward_loss(reward_net: RewardNet, agent_sa, agent_mask, expert_sa, expert_m
     reference code does). One forward pass for both, so that batch norm sees agent and expert together.
     sa [N, H, d], mask [N, H] -> (loss, mean agent reward, mean expert reward)"""
     agent, expert = agent_sa[agent_mask], expert_sa[expert_mask]
-    rewards = reward_net(torch.cat([agent, expert]))
-    r_agent, r_expert = rewards.split([len(agent), len(expert)])
-    return r_agent.mean() - r_expert.mean() + args.reward_l2 * rewards.pow(2).mean(), r_agent.mean(), r_expert.mean()
+    r_agent, r_expert = reward_net(torch.cat([agent, expert])).split([len(agent), len(expert)])
+    l2 = args.reward_l2 * (r_agent.pow(2).mean() + r_expert.pow(2).mean())
+    return r_agent.mean() - r_expert.mean() + l2, r_agent.mean(), r_expert.mean()
 
 
 # ---- end of the reward loss ----

@@ -224,7 +224,8 @@ def read_progress(run_root):
 @pytest.mark.parametrize("leader", ["pal", "ral"])
 def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_file, hopper_expert_file, world_model_file):
     out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
-                     "--world-model-path", world_model_file, "--leader", leader, "--output-dir", str(tmp_path), *SMOKE)
+                     "--world-model-path", world_model_file, "--leader", leader, "--output-dir", str(tmp_path), *SMOKE,
+                     *(["--expert-start-ratio", "0.5"] if leader == "ral" else []))  # RAL's runs also branch from expert states
     assert out.returncode == 0, out.stderr[-3000:]
     run_dir, rows = read_progress(tmp_path)
     assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["sac_updates"]) == 20
@@ -232,7 +233,7 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
     with open(os.path.join(run_dir, "args.json")) as f:
         saved = json.load(f)
-    assert saved["leader"] == leader and saved["rollout_length"] == 43 and saved["penalty"] == "max-std"  # task defaults resolved
+    assert saved["leader"] == leader and saved["expert_start_ratio"] == (0.5 if leader == "ral" else 0.0) and saved["rollout_length"] == 43 and saved["penalty"] == "max-std"  # task defaults resolved
     assert saved["reward_steps"] == ({"rankirl_ml": 10}.get(variant.__name__, 50) if leader == "pal" else 5)  # the loss's schedule
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     assert {"actor", "qf", "qf_target", "reward_net", "actor_optimizer", "q_optimizer", "alpha_optimizer", "reward_optimizer"} <= set(checkpoint)
@@ -268,6 +269,7 @@ def test_bad_input_gives_clean_errors(tmp_path, hopper_file, hopper_expert_file,
                         hidden_dim=8, num_layers=4), env="walker2d")
     _clean_error(run_script("rankirl_ml", *base, "--rollout-length", "0"), "--rollout-length 0", "at least 1")
     _clean_error(run_script("rankirl_ml", *base, "--real-ratio", "1.5"), "--real-ratio 1.5")
+    _clean_error(run_script("rankirl_ml", *base, "--expert-start-ratio", "-0.1"), "--expert-start-ratio -0.1", "[0, 1)")
     base[base.index("--num-expert-trajs") + 1] = "3"
     _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path", other),
                  "walker.pt", "walker2d", "not hopper")
