@@ -95,7 +95,9 @@ class Args:
     q_lr: float = 3e-4
     """critic learning rate"""
     alpha_lr: float = 3e-4
-    """entropy temperature learning rate; the target entropy is -|A|"""
+    """entropy temperature learning rate"""
+    target_entropy_scale: float = 0.5
+    """SAC's entropy target is -scale * |A|: 0.5 as in Offline ML-IRL's code (CleanRL's online SAC uses 1)"""
     # reward learning
     reward_lr: float = 1e-4
     """reward net Adam learning rate"""
@@ -692,7 +694,7 @@ if __name__ == "__main__":
     qf_target = TwinQ(obs_dim, act_dim).to(device)
     qf_target.load_state_dict(qf.state_dict())
     log_alpha = torch.zeros(1, device=device, requires_grad=True)
-    target_entropy = -float(act_dim)
+    target_entropy = -args.target_entropy_scale * act_dim
     # fused Adam: the same update in one kernel per optimizer (about 10% faster SAC steps on this CPU)
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr, fused=True)
     q_optimizer = torch.optim.Adam(qf.parameters(), lr=args.q_lr, fused=True)
