@@ -76,9 +76,9 @@ class Args:
     real_ratio: float = 0.05
     """fraction of each SAC batch drawn from the dataset instead of model rollouts"""
     expert_start_ratio: float = 0.0
-    """fraction of the rollout start states drawn from the expert demonstrations' states instead of D (0: from D only,
-    as MOPO and Offline ML-IRL do); the expert's states are where the policy must act well, and medium-replay data
-    rarely reaches them"""
+    """fraction of the rollout start states drawn from the expert demonstrations' states (the --reward-horizon steps
+    the reward step uses) instead of D; 0 starts from D only, as MOPO and Offline ML-IRL do. The expert's states are
+    where the policy must act well, and medium-replay data rarely reaches them"""
     # SAC
     iterations: int = 1000
     """iterations of Algorithm 1"""
