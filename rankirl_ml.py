@@ -96,8 +96,8 @@ class Args:
     """critic learning rate"""
     alpha_lr: float = 3e-4
     """entropy temperature learning rate"""
-    target_entropy_scale: float = 0.5
-    """SAC's entropy target is -scale * |A|: 0.5 as in Offline ML-IRL's code (CleanRL's online SAC uses 1)"""
+    target_entropy_scale: float = 1.0
+    """SAC's entropy target is -scale * |A| (CleanRL's choice; Offline ML-IRL's code uses 0.5)"""
     # reward learning
     reward_lr: float = 1e-4
     """reward net Adam learning rate"""
@@ -114,9 +114,9 @@ class Args:
     50, a cap with early stopping; ral 5, fixed)"""
     reward_patience: int = 3
     """pal: stop a reward update after this many steps without a lower held-out loss"""
-    reward_l2: float = 0.0
+    reward_l2: float = 0.1
     """c in the ML loss's c * (mean_A r^2 + mean_E r^2): gives the linear loss a minimum, at agent -1/(2c) and
-    expert +1/(2c), so the reward cannot drift to the clamp"""
+    expert +1/(2c), so the reward cannot drift to the clamp (0: eq. 3 alone, which drifted there; README)"""
     # evaluation and logging
     eval_every: int = 5
     """iterations between evaluations in the real env"""

@@ -96,8 +96,8 @@ class Args:
     """critic learning rate"""
     alpha_lr: float = 3e-4
     """entropy temperature learning rate"""
-    target_entropy_scale: float = 0.5
-    """SAC's entropy target is -scale * |A|: 0.5 as in Offline ML-IRL's code (CleanRL's online SAC uses 1)"""
+    target_entropy_scale: float = 1.0
+    """SAC's entropy target is -scale * |A| (CleanRL's choice; Offline ML-IRL's code uses 0.5)"""
     # reward learning
     reward_lr: float = 1e-4
     """reward net Adam learning rate"""

@@ -97,7 +97,7 @@ def test_pal_update_stops_early_on_the_held_out_loss():
 def test_one_ml_step_raises_expert_reward_relative_to_agent():
     torch.manual_seed(0)
     agent, agent_mask, expert, expert_mask = fixed_trajectories()
-    args = ml.Args()
+    args = ml.Args(reward_l2=0.0)  # eq. 3 alone
     net = ml.RewardNet(14, 0)
     optimizer = torch.optim.Adam(net.parameters(), lr=args.reward_lr, weight_decay=args.reward_weight_decay)
 
