@@ -134,7 +134,7 @@ def test_ml_plus_rank_is_the_sum():
     agent, agent_mask, expert, expert_mask = fixed_trajectories()
     args = ml_rank.Args(rank_coef=0.5)
     net = lambda sa: sa[:, 0] + 0.1 * sa[:, 1]  # any fixed reward
-    ml_part = ml.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
+    ml_part = ml.reward_loss(net, agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.0))[0]  # eq. 3 alone: the ranking term bounds it
     rank_part = rank.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
     total = ml_rank.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
     assert total.item() == pytest.approx((ml_part + 0.5 * rank_part).item(), rel=1e-6)
