@@ -71,6 +71,9 @@ class Args:
     bf16_rollouts: bool = False
     """run the world model's and the actor's matmuls in bfloat16 during rollouts (autocast): faster rollouts on
     CPUs with bf16 matmul units (AMX, AVX-512 BF16) and on GPUs; the penalty statistics stay within 1% of fp32 (tests/test_variants.py)"""
+    onednn: bool = False
+    """run the fp32 layers' GEMMs on oneDNN instead of MKL (CPU only): on AMD CPUs, where MKL uses only AVX2, SAC
+    updates and rollouts are faster; the same fp32 arithmetic up to rounding (tests/test_variants.py)"""
     model_retain_iterations: int = 5
     """the model buffer keeps the rollouts of this many iterations"""
     real_ratio: float = 0.05
@@ -267,6 +270,44 @@ def load_expert_trajectories(path: str, env_id: str, num_trajs: int, horizon: in
     return obs, actions, mask
 
 
+# ---- fp32 GEMMs on oneDNN (--onednn) ----
+# PyTorch runs fp32 matmuls on CPU through MKL, which takes its AVX2 code on AMD CPUs even where they have AVX-512:
+# half the FLOP rate of oneDNN, the library PyTorch already uses for bf16 (scripts/benchmark_speed.py measures both).
+# --onednn sends the fp32 layers' GEMMs, forward and backward, to oneDNN: the same fp32 sums in another order.
+ONEDNN_GEMMS = False  # set from --onednn
+
+
+def onednn_gemm(a: torch.Tensor, b: torch.Tensor, bias: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """a @ b.T (+ bias) in fp32 on oneDNN: a [M, K], b [N, K], strided views allowed"""
+    return torch.ops.mkldnn._linear_pointwise(a, b, bias, "none", [], "")
+
+
+class OneDNNLinear(torch.autograd.Function):
+    """F.linear(x, weight, bias) with its backward's two GEMMs, skipping the gradients nobody needs, as autograd does"""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):
+        ctx.save_for_backward(x, weight)
+        return onednn_gemm(x, weight, bias)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        need_x, need_weight, need_bias = ctx.needs_input_grad
+        return (onednn_gemm(grad, weight.t()) if need_x else None, onednn_gemm(grad.t(), x.t()) if need_weight else None,
+                grad.sum(0) if need_bias else None)
+
+
+def use_onednn(x: torch.Tensor) -> bool:
+    # bf16 autocast already runs on oneDNN, and CUDA has its own GEMMs
+    return ONEDNN_GEMMS and x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
+
+
+class Linear(nn.Linear):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return OneDNNLinear.apply(x, self.weight, self.bias) if use_onednn(x) else F.linear(x, self.weight, self.bias)
+
+
 # ---- the world model: copied from world_model.py; rollouts use only the elites ----
 class EnsembleLinear(nn.Module):
     """E independent linear layers applied as one batched matmul: weight [E, in, out]."""
@@ -278,6 +319,8 @@ class EnsembleLinear(nn.Module):
         self.bias = nn.Parameter(torch.empty(num_members, 1, out_dim).uniform_(-bound, bound))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [E, B, in] -> [E, B, out]
+        if use_onednn(x):  # one GEMM per member
+            return torch.stack([OneDNNLinear.apply(x_i, w.t(), b[0]) for x_i, w, b in zip(x, self.weight, self.bias)])
         return torch.baddbmm(self.bias, x, self.weight)
 
 
@@ -421,11 +464,11 @@ class Actor(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int = 256):
         super().__init__()
         self.trunk = nn.Sequential(
-            nn.Linear(obs_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
+            Linear(obs_dim, hidden_dim), nn.ReLU(), Linear(hidden_dim, hidden_dim), nn.ReLU(),
+            Linear(hidden_dim, hidden_dim), nn.ReLU(),
         )
-        self.mean = nn.Linear(hidden_dim, act_dim)
-        self.log_std = nn.Linear(hidden_dim, act_dim)
+        self.mean = Linear(hidden_dim, act_dim)
+        self.log_std = Linear(hidden_dim, act_dim)
 
     def forward(self, obs: torch.Tensor):
         h = self.trunk(obs)  # (in bf16 under --bf16-rollouts' autocast; the heads' outputs are fp32 either way)
@@ -498,8 +541,8 @@ class RewardNet(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int = 256):
         super().__init__()
         self.net = nn.Sequential(
-            nn.Linear(obs_dim + act_dim, hidden_dim), nn.BatchNorm1d(hidden_dim), nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, 1),
+            Linear(obs_dim + act_dim, hidden_dim), nn.BatchNorm1d(hidden_dim), nn.ReLU(),
+            Linear(hidden_dim, hidden_dim), nn.ReLU(), Linear(hidden_dim, 1),
         )
 
     def forward(self, sa: torch.Tensor) -> torch.Tensor:  # [B, obs_dim + act_dim] -> [B]
@@ -633,6 +676,9 @@ if __name__ == "__main__":
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    ONEDNN_GEMMS = args.onednn and device.type == "cpu"
+    if ONEDNN_GEMMS and not (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")):
+        raise SystemExit("error: --onednn: this PyTorch build has no oneDNN linear op; run without --onednn")
 
     # data D (s, a, s') and expert demonstrations tau_E; no rewards
     env_id = ENV_IDS[args.env]

@@ -62,6 +62,9 @@ class Args:
     """stop after this many epochs in which no member improves its holdout MSE by 1%"""
     max_epochs: Optional[int] = None
     """cap on training epochs (default: train until early stopping)"""
+    onednn: bool = False
+    """run the ensemble's fp32 GEMMs on oneDNN instead of MKL (CPU only): faster on AMD CPUs, where MKL uses only
+    AVX2; the same fp32 arithmetic up to rounding"""
     # run
     seed: int = 1
     """seed of random, numpy and torch"""
@@ -164,6 +167,39 @@ def load_dataset(path: str, env_id: str) -> dict:
     )
 
 
+# ---- fp32 GEMMs on oneDNN (--onednn) ----
+# PyTorch runs fp32 matmuls on CPU through MKL, which takes its AVX2 code on AMD CPUs even where they have AVX-512:
+# half the FLOP rate of oneDNN, the library PyTorch already uses for bf16 (scripts/benchmark_speed.py measures both).
+# --onednn sends the fp32 layers' GEMMs, forward and backward, to oneDNN: the same fp32 sums in another order.
+ONEDNN_GEMMS = False  # set from --onednn
+
+
+def onednn_gemm(a: torch.Tensor, b: torch.Tensor, bias: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """a @ b.T (+ bias) in fp32 on oneDNN: a [M, K], b [N, K], strided views allowed"""
+    return torch.ops.mkldnn._linear_pointwise(a, b, bias, "none", [], "")
+
+
+class OneDNNLinear(torch.autograd.Function):
+    """F.linear(x, weight, bias) with its backward's two GEMMs, skipping the gradients nobody needs, as autograd does"""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):
+        ctx.save_for_backward(x, weight)
+        return onednn_gemm(x, weight, bias)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        need_x, need_weight, need_bias = ctx.needs_input_grad
+        return (onednn_gemm(grad, weight.t()) if need_x else None, onednn_gemm(grad.t(), x.t()) if need_weight else None,
+                grad.sum(0) if need_bias else None)
+
+
+def use_onednn(x: torch.Tensor) -> bool:
+    # bf16 autocast already runs on oneDNN, and CUDA has its own GEMMs
+    return ONEDNN_GEMMS and x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
+
+
 # ---- the world model: E Gaussians in one vectorized module ----
 class EnsembleLinear(nn.Module):
     """E independent linear layers applied as one batched matmul: weight [E, in, out]."""
@@ -175,6 +211,8 @@ class EnsembleLinear(nn.Module):
         self.bias = nn.Parameter(torch.empty(num_members, 1, out_dim).uniform_(-bound, bound))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [E, B, in] -> [E, B, out]
+        if use_onednn(x):  # one GEMM per member
+            return torch.stack([OneDNNLinear.apply(x_i, w.t(), b[0]) for x_i, w, b in zip(x, self.weight, self.bias)])
         return torch.baddbmm(self.bias, x, self.weight)
 
 
@@ -330,6 +368,9 @@ if __name__ == "__main__":
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    ONEDNN_GEMMS = args.onednn and device.type == "cpu"
+    if ONEDNN_GEMMS and not (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")):
+        raise SystemExit("error: --onednn: this PyTorch build has no oneDNN linear op; run without --onednn")
 
     env_id = ENV_IDS[args.env]
     dataset_path = find_dataset(args.env, args.dataset, args.data_dir, args.dataset_path)

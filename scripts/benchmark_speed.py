@@ -5,11 +5,14 @@
 Uses the variant script's own code (rankirl_rank.py, imported by path) on the chosen device, in one process, so
 the ratios compare like with like:
 - the ceiling: GFLOP/s of a plain fp32 matmul at the SAC layer shape (256 x 256 x 256) and of the ensemble's
-  batched matmul at the rollout shape ([elites, chunk, 200] x [elites, 200, 200]);
-- SAC: updates per second and `sac_efficiency` = the FLOP rate of those updates over the matmul ceiling;
+  batched matmul at the rollout shape ([elites, chunk, 200] x [elites, 200, 200]), each through PyTorch's default
+  (MKL on CPU) and, on CPU, through oneDNN (the variants' --onednn); the faster of the two is the fp32 ceiling;
+- SAC: updates per second and `sac_efficiency` = the FLOP rate of those updates over the fp32 ceiling, on the
+  default path and with --onednn (`sac_onednn_*`);
 - rollouts: model transitions per second at `--rollout-batch-size` x h with the full penalty, and
-  `rollout_efficiency` over the batched-matmul ceiling (fp32); the same rollouts with bf16 matmuls and their speed-up;
-- `iteration_seconds`: one reference-setting iteration (hopper, h = 43, 50,000 starts, 1000 SAC updates, a
+  `rollout_efficiency` over the batched-matmul fp32 ceiling, on the default path, with --onednn and with bf16
+  matmuls (--bf16-rollouts), and their speed-ups;
+- `iteration_seconds`: one reference-setting iteration (with the --onednn and --bf16-rollouts given here) (hopper, h = 43, 50,000 starts, 1000 SAC updates, a
   reward update, an evaluation), split by phase, on data and a world model the benchmark makes itself (random
   hopper transitions and an untrained ensemble: the timings do not depend on what the weights are, since rollouts
   do the same work whatever terminates and evaluation is capped by --eval-episodes of the real env);
@@ -48,9 +51,11 @@ class Args:
     eval_episodes: int = 10
     """evaluation episodes in the iteration"""
     bf16_rollouts: bool = False
-    """run the iteration's rollouts with the variants' --bf16-rollouts (both precisions' rollout speeds are always measured)"""
+    """run the iteration's rollouts with the variants' --bf16-rollouts (every path's rollout speed is always measured)"""
+    onednn: bool = False
+    """run the iteration with the variants' --onednn (SAC and rollouts are always measured both ways on CPU)"""
     repeats: int = 2
-    """timings of SAC and of the rollouts repeated this often, fp32 and bf16 interleaved, and the best kept: on a
+    """timings of SAC and of the rollouts repeated this often, the paths interleaved, and the best kept: on a
     shared machine the hypervisor's steal comes and goes"""
     seed: int = 1
     """seed of torch and numpy"""
@@ -101,21 +106,30 @@ if __name__ == "__main__":
     v = load_variant("rankirl_rank")
     obs_dim, act_dim, hidden, elites = 11, 3, 256, 5
     results = dict(device=str(device), cpu=cpu_model(), torch=torch.__version__, threads=torch.get_num_threads(),
-                   bf16_rollouts=args.bf16_rollouts)
+                   bf16_rollouts=args.bf16_rollouts, onednn=args.onednn)
     if device.type == "cuda":
         results["gpu"] = torch.cuda.get_device_name()
+    # the GEMM paths measured: PyTorch's default, and oneDNN on CPU (the variants' --onednn)
+    paths = {"": False, "onednn_": True} if device.type == "cpu" else {"": False}
 
-    # the ceiling
+    # the ceilings
     a, b = torch.randn(256, 256, device=device), torch.randn(256, 256, device=device)
     results["matmul_gflops"] = 2 * 256**3 / timed(lambda: a @ b, device, 5000) / 1e9
     chunk = min(args.rollout_batch_size, 2048)  # model_step runs the ensemble in chunks of 2048 rows
     x, w = torch.randn(elites, chunk, 200, device=device), torch.randn(elites, 200, 200, device=device)
-    results["ensemble_bmm_gflops"] = 2 * elites * chunk * 200 * 200 / timed(lambda: torch.bmm(x, w), device, 500) / 1e9
+    bmm_flops = 2 * elites * chunk * 200 * 200
+    results["ensemble_bmm_gflops"] = bmm_flops / timed(lambda: torch.bmm(x, w), device, 500) / 1e9
+    if device.type == "cpu":
+        results["onednn_matmul_gflops"] = 2 * 256**3 / timed(lambda: v.onednn_gemm(a, b.t()), device, 5000) / 1e9
+        results["onednn_ensemble_gflops"] = bmm_flops / timed(
+            lambda: torch.stack([v.onednn_gemm(x_i, w_i.t()) for x_i, w_i in zip(x, w)]), device, 500) / 1e9
+    matmul_ceiling = max(results["matmul_gflops"], results.get("onednn_matmul_gflops", 0))
+    ensemble_ceiling = max(results["ensemble_bmm_gflops"], results.get("onednn_ensemble_gflops", 0))
 
     # SAC: FLOPs of one update, counting forward as F and a backward as 2F (1F where only input grads are needed)
     actor, qf, qf_target = v.Actor(obs_dim, act_dim).to(device), v.TwinQ(obs_dim, act_dim).to(device), v.TwinQ(obs_dim, act_dim).to(device)
     log_alpha = torch.zeros(1, device=device, requires_grad=True)
-    optimizers = [torch.optim.Adam(p, lr=3e-4) for p in (actor.parameters(), qf.parameters(), [log_alpha])]
+    optimizers = [torch.optim.Adam(p, lr=3e-4, fused=True) for p in (actor.parameters(), qf.parameters(), [log_alpha])]  # as the variants
     sac_args = v.Args()
     batch = dict(observations=torch.randn(256, obs_dim, device=device), actions=torch.rand(256, act_dim, device=device) * 2 - 1,
                  next_observations=torch.randn(256, obs_dim, device=device), rewards=torch.randn(256, device=device),
@@ -124,34 +138,48 @@ if __name__ == "__main__":
     f_critic = 2 * mlp_flops([obs_dim + act_dim, hidden, hidden, hidden, 1], 256)  # both critics
     # target (actor + target critics), critic step (fwd + bwd), actor step (actor fwd + bwd, critics fwd + input grads)
     sac_flops = (f_actor + f_critic) + 3 * f_critic + (3 * f_actor + 2 * f_critic)
-    seconds = min(timed(lambda: v.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, sac_args, -float(act_dim)),
-                        device, args.sac_updates) for _ in range(args.repeats))
-    results["sac_updates_per_s"] = 1 / seconds
-    results["sac_gflops"] = sac_flops / seconds / 1e9
-    results["sac_efficiency"] = results["sac_gflops"] / results["matmul_gflops"]
+
+    def sac_seconds(onednn: bool) -> float:
+        v.ONEDNN_GEMMS = onednn
+        return timed(lambda: v.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, sac_args, -float(act_dim)),
+                     device, args.sac_updates)
+
+    seconds = {path: min(sac_seconds(onednn) for _ in range(args.repeats)) for path, onednn in paths.items()}
+    for path in paths:
+        results[f"sac_{path}updates_per_s"] = 1 / seconds[path]
+        results[f"sac_{path}gflops"] = sac_flops / seconds[path] / 1e9
+        results[f"sac_{path}efficiency"] = results[f"sac_{path}gflops"] / matmul_ceiling
 
     # rollouts with the full penalty, on an elites-only ensemble like the variants use
     model = v.GaussianEnsemble(obs_dim, act_dim, num_members=elites, num_elites=elites).to(device).eval().requires_grad_(False)
     starts = torch.randn(args.rollout_batch_size, obs_dim, device=device)
     starts[:, 0] = 1.25  # healthy hopper height: branches start alive
-    seconds = {False: [], True: []}
-    for bf16 in (False, True):  # warm-up, both precisions
-        v.rollout(actor, model, starts[:2048], args.rollout_length, v.hopper_done, "max-std", bf16)
+    rollout_paths = {path: (onednn, False) for path, onednn in paths.items()} | {"bf16_": (False, True)}
+
+    def rollout_seconds(onednn: bool, bf16: bool, rows: Optional[int] = None) -> float:
+        v.ONEDNN_GEMMS = onednn
+        return timed(lambda: v.rollout(actor, model, starts[:rows], args.rollout_length, v.hopper_done, "max-std", bf16),
+                     device, 1, warmup=False)
+
+    for onednn, bf16 in rollout_paths.values():  # warm-up
+        rollout_seconds(onednn, bf16, 2048)
+    seconds = {path: [] for path in rollout_paths}
     for _ in range(args.repeats):
-        for bf16 in (False, True):
-            seconds[bf16].append(timed(lambda: v.rollout(actor, model, starts, args.rollout_length, v.hopper_done, "max-std", bf16),
-                                       device, 1, warmup=False))
+        for path, (onednn, bf16) in rollout_paths.items():
+            seconds[path].append(rollout_seconds(onednn, bf16))
     transitions = args.rollout_batch_size * args.rollout_length
     per_step = elites * mlp_flops([obs_dim + act_dim, 200, 200, 200, 200, 2 * obs_dim], 1) + mlp_flops([obs_dim, hidden, hidden, hidden, 2 * act_dim], 1)
-    results["rollout_transitions_per_s"] = transitions / min(seconds[False])
+    for path in rollout_paths:
+        results[f"rollout_{path}transitions_per_s"] = transitions / min(seconds[path])
+        results[f"rollout_{path}efficiency"] = per_step * results[f"rollout_{path}transitions_per_s"] / 1e9 / ensemble_ceiling
+        if path:
+            results[f"rollout_{path}speedup"] = results[f"rollout_{path}transitions_per_s"] / results["rollout_transitions_per_s"]
     results["rollout_gflops"] = per_step * results["rollout_transitions_per_s"] / 1e9
-    results["rollout_efficiency"] = results["rollout_gflops"] / results["ensemble_bmm_gflops"]
-    results["rollout_bf16_transitions_per_s"] = transitions / min(seconds[True])
-    results["rollout_bf16_speedup"] = results["rollout_bf16_transitions_per_s"] / results["rollout_transitions_per_s"]
 
     # one iteration, phase by phase, as the main loop runs it
+    v.ONEDNN_GEMMS = args.onednn and device.type == "cpu"
     reward_net = v.RewardNet(obs_dim, act_dim).to(device).eval()
-    reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=1e-4, weight_decay=1e-3)
+    reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=1e-4, weight_decay=1e-3, fused=True)
     rank_args = v.Args()
     buffer = v.ModelBuffer(5 * transitions, obs_dim, act_dim, device)
     expert_sa = torch.randn(10, 200, obs_dim + act_dim, device=device)
@@ -181,8 +209,8 @@ if __name__ == "__main__":
     results.update(phases)
     results["iteration_seconds"] = sum(phases.values())
     # what the two big phases would take at the fp32 ceilings: the iteration's floor on this device in fp32
-    results["rollout_floor_s"] = per_step * transitions / (results["ensemble_bmm_gflops"] * 1e9)
-    results["sac_floor_s"] = args.policy_steps * sac_flops / (results["matmul_gflops"] * 1e9)
+    results["rollout_floor_s"] = per_step * transitions / (ensemble_ceiling * 1e9)
+    results["sac_floor_s"] = args.policy_steps * sac_flops / (matmul_ceiling * 1e9)
 
     width = max(len(k) for k in results)
     for k, val in results.items():

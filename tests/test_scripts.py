@@ -77,12 +77,15 @@ def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
 def test_benchmark_speed_writes_its_figures(tmp_path):
     out = tmp_path / "speed.json"
     result = subprocess.run([sys.executable, "scripts/benchmark_speed.py", "--rollout-batch-size", "500", "--rollout-length", "3",
-                             "--policy-steps", "5", "--sac-updates", "5", "--eval-episodes", "1", "--bf16-rollouts", "--json", str(out)],
+                             "--policy-steps", "5", "--sac-updates", "5", "--eval-episodes", "1", "--bf16-rollouts", "--onednn", "--json", str(out)],
                             cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
     assert result.returncode == 0, result.stderr[-2000:]
     figures = json.loads(out.read_text())
     for key in ("sac_updates_per_s", "sac_efficiency", "rollout_efficiency", "rollout_bf16_speedup", "iteration_seconds", "reward_s",
-                "rollout_s", "sac_s", "eval_s", "rollout_floor_s", "sac_floor_s"):
+                "rollout_s", "sac_s", "eval_s", "rollout_floor_s", "sac_floor_s", "onednn_matmul_gflops", "sac_onednn_updates_per_s",
+                "sac_onednn_efficiency", "rollout_onednn_efficiency", "rollout_onednn_speedup"):
         assert figures[key] > 0, key
+    # efficiencies are over the faster library's fp32 ceiling
+    assert figures["sac_efficiency"] == figures["sac_gflops"] / max(figures["matmul_gflops"], figures["onednn_matmul_gflops"])
     assert figures["iteration_seconds"] == sum(figures[k] for k in ("reward_s", "rollout_s", "sac_s", "eval_s"))
     assert "sac_efficiency" in result.stdout and figures["cpu"]

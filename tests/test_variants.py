@@ -125,6 +125,56 @@ def test_bf16_rollouts_keep_actions_and_penalties_close_to_fp32(variant, world_m
     assert abs(u16.mean() / u32.mean() - 1) < 0.01
 
 
+def _sac_step(variant, onednn, monkeypatch):
+    monkeypatch.setattr(variant, "ONEDNN_GEMMS", onednn)
+    torch.manual_seed(0)
+    actor, qf, qf_target = variant.Actor(11, 3), variant.TwinQ(11, 3), variant.TwinQ(11, 3)
+    qf_target.load_state_dict(qf.state_dict())
+    log_alpha = torch.zeros(1, requires_grad=True)
+    optimizers = [torch.optim.Adam(m, lr=3e-4, fused=True) for m in (actor.parameters(), qf.parameters(), [log_alpha])]
+    batch = dict(observations=torch.randn(256, 11), actions=torch.rand(256, 3) * 2 - 1, next_observations=torch.randn(256, 11),
+                 rewards=torch.randn(256), dones=(torch.rand(256) < 0.1).float())
+    losses = [variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, variant.Args(), -3.0) for _ in range(3)]
+    grads = [p.grad for p in list(actor.parameters()) + list(qf.parameters())]
+    return losses, grads, [p.detach().clone() for p in list(actor.parameters()) + list(qf.parameters())]
+
+
+def test_onednn_sac_updates_match_the_default_path(variant, monkeypatch):
+    """--onednn changes only which library sums the fp32 GEMMs: over three SAC updates from the same start, losses,
+    gradients and weights agree with the default (MKL) path to fp32 rounding, and they are not bit-identical (the
+    oneDNN path did run)."""
+    (loss_mkl, grad_mkl, param_mkl), (loss_dnn, grad_dnn, param_dnn) = (_sac_step(variant, flag, monkeypatch) for flag in (False, True))
+    for a, b in zip(loss_mkl, loss_dnn):
+        for key in a:
+            assert torch.allclose(a[key], b[key], rtol=1e-4, atol=1e-5), key
+    for a, b in zip(grad_mkl + param_mkl, grad_dnn + param_dnn):
+        assert a.shape == b.shape and (a - b).abs().max() <= 1e-4 * a.abs().max() + 1e-7
+    assert not all(torch.equal(a, b) for a, b in zip(grad_mkl, grad_dnn))
+
+
+def test_onednn_rollouts_and_reward_match_the_default_path(variant, world_model_file, hopper_file, monkeypatch):
+    data = variant.load_dataset(hopper_file, "Hopper-v4")
+    obs = torch.as_tensor(data["observations"][:3000])
+    model = variant.load_world_model(world_model_file, "hopper", 11, 3, torch.device("cpu"), hopper_file)
+    torch.manual_seed(0)
+    actor, reward_net = variant.Actor(11, 3), variant.RewardNet(11, 3).eval()
+    runs = {}
+    for onednn in (False, True):
+        monkeypatch.setattr(variant, "ONEDNN_GEMMS", onednn)
+        torch.manual_seed(1)
+        run = variant.rollout(actor, model, obs, 5, variant.hopper_done, "max-std")
+        with torch.no_grad():
+            runs[onednn] = run, reward_net(torch.cat([run["observations"], run["actions"]], -1).flatten(0, 1))
+    (run_mkl, r_mkl), (run_dnn, r_dnn) = runs[False], runs[True]
+    first = run_mkl["mask"][:, 0]
+    assert torch.allclose(run_mkl["penalties"][:, 0], run_dnn["penalties"][:, 0], rtol=1e-4)
+    assert torch.allclose(run_mkl["next_observations"][:, 0], run_dnn["next_observations"][:, 0], rtol=1e-4, atol=1e-4)
+    assert (run_mkl["mask"] == run_dnn["mask"]).float().mean() > 0.99 and first.all()
+    same = (run_mkl["mask"] == run_dnn["mask"]).all(-1).repeat_interleave(5)
+    assert torch.allclose(r_mkl[same], r_dnn[same], rtol=1e-3, atol=1e-4)
+    assert not torch.equal(run_mkl["penalties"], run_dnn["penalties"])
+
+
 def test_reward_output_is_clamped(variant):
     net = variant.RewardNet(11, 3).eval()
     with torch.no_grad():
@@ -225,7 +275,7 @@ def read_progress(run_root):
 def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_file, hopper_expert_file, world_model_file):
     out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
                      "--world-model-path", world_model_file, "--leader", leader, "--output-dir", str(tmp_path), *SMOKE,
-                     *(["--expert-start-ratio", "0.5"] if leader == "ral" else []))  # RAL's runs also branch from expert states
+                     *(["--expert-start-ratio", "0.5"] if leader == "ral" else ["--onednn"]))  # RAL's runs also branch from expert states
     assert out.returncode == 0, out.stderr[-3000:]
     run_dir, rows = read_progress(tmp_path)
     assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["sac_updates"]) == 20
@@ -233,6 +283,7 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
     with open(os.path.join(run_dir, "args.json")) as f:
         saved = json.load(f)
+    assert saved["onednn"] == (leader == "pal")
     assert saved["leader"] == leader and saved["expert_start_ratio"] == (0.5 if leader == "ral" else 0.0) and saved["rollout_length"] == 43 and saved["penalty"] == "max-std"  # task defaults resolved
     assert saved["reward_steps"] == ({"rankirl_ml": 10}.get(variant.__name__, 50) if leader == "pal" else 5)  # the loss's schedule
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)

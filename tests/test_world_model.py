@@ -131,6 +131,23 @@ def test_weights_are_vectorized():
     assert not any(isinstance(m, torch.nn.Linear) for m in model.modules())
 
 
+def test_onednn_gradients_match_the_default_path(monkeypatch):
+    """--onednn sends each member's GEMMs to oneDNN: the NLL and every gradient agree with baddbmm's to fp32 rounding."""
+    torch.manual_seed(0)
+    model = wm.GaussianEnsemble(11, 3, num_members=7)
+    obs, act, delta = torch.randn(7, 256, 11), torch.randn(7, 256, 3), 0.1 * torch.randn(7, 256, 11)
+    results = []
+    for onednn in (False, True):
+        monkeypatch.setattr(wm, "ONEDNN_GEMMS", onednn)
+        model.zero_grad()
+        loss = wm.gaussian_nll(model, obs, act, delta)
+        loss.backward()
+        results.append([loss.detach()] + [p.grad.clone() for p in model.parameters()])
+    for a, b in zip(*results):
+        assert (a - b).abs().max() <= 1e-4 * a.abs().max() + 1e-7
+    assert not all(torch.equal(a, b) for a, b in zip(*results))
+
+
 def test_fit_lowers_nll_and_beats_no_change_baseline(fitted):
     model, result = fitted
     assert result["train_nll"][-1] < result["train_nll"][0] - 1.0
