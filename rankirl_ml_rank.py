@@ -71,7 +71,7 @@ class Args:
     """run the world model's and the actor's matmuls in bfloat16 during rollouts (autocast): faster rollouts on
     CPUs with bf16 matmul units (AMX, AVX-512 BF16) and on GPUs; the penalty statistics stay within 1% of fp32 (tests/test_variants.py)"""
     onednn: bool = False
-    """run the fp32 layers' GEMMs on oneDNN instead of MKL (CPU only): on AMD CPUs, where MKL uses only AVX2, SAC
+    """run the fp32 layers' GEMMs on oneDNN instead of MKL (CPU only): on AMD CPUs, where MKL runs at AVX2 speed, SAC
     updates and rollouts are faster; the same fp32 arithmetic up to rounding (tests/test_variants.py)"""
     model_retain_iterations: int = 5
     """the model buffer keeps the rollouts of this many iterations"""
@@ -275,8 +275,9 @@ def load_expert_trajectories(path: str, env_id: str, num_trajs: int, horizon: in
 
 
 # ---- fp32 GEMMs on oneDNN (--onednn) ----
-# PyTorch runs fp32 matmuls on CPU through MKL, which takes its AVX2 code on AMD CPUs even where they have AVX-512:
-# half the FLOP rate of oneDNN, the library PyTorch already uses for bf16 (scripts/benchmark_speed.py measures both).
+# PyTorch runs fp32 matmuls on CPU through MKL, which on AMD CPUs runs at about the AVX2 rate even where they have
+# AVX-512: half the FLOP rate of oneDNN, the library PyTorch already uses for bf16 (scripts/benchmark_speed.py
+# measures both).
 # --onednn sends the fp32 layers' GEMMs, forward and backward, to oneDNN: the same fp32 sums in another order.
 ONEDNN_GEMMS = False  # set from --onednn
 

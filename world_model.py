@@ -63,8 +63,8 @@ class Args:
     max_epochs: Optional[int] = None
     """cap on training epochs (default: train until early stopping)"""
     onednn: bool = False
-    """run the ensemble's fp32 GEMMs on oneDNN instead of MKL (CPU only): faster on AMD CPUs, where MKL uses only
-    AVX2; the same fp32 arithmetic up to rounding"""
+    """run the ensemble's fp32 GEMMs on oneDNN instead of MKL (CPU only): faster on AMD CPUs, where MKL runs at
+    AVX2 speed; the same fp32 arithmetic up to rounding"""
     # run
     seed: int = 1
     """seed of random, numpy and torch"""
@@ -168,8 +168,9 @@ def load_dataset(path: str, env_id: str) -> dict:
 
 
 # ---- fp32 GEMMs on oneDNN (--onednn) ----
-# PyTorch runs fp32 matmuls on CPU through MKL, which takes its AVX2 code on AMD CPUs even where they have AVX-512:
-# half the FLOP rate of oneDNN, the library PyTorch already uses for bf16 (scripts/benchmark_speed.py measures both).
+# PyTorch runs fp32 matmuls on CPU through MKL, which on AMD CPUs runs at about the AVX2 rate even where they have
+# AVX-512: half the FLOP rate of oneDNN, the library PyTorch already uses for bf16 (scripts/benchmark_speed.py
+# measures both).
 # --onednn sends the fp32 layers' GEMMs, forward and backward, to oneDNN: the same fp32 sums in another order.
 ONEDNN_GEMMS = False  # set from --onednn
 

@@ -16,6 +16,7 @@ the ratios compare like with like:
   reward update, an evaluation), split by phase, on data and a world model the benchmark makes itself (random
   hopper transitions and an untrained ensemble: the timings do not depend on what the weights are, since rollouts
   do the same work whatever terminates and evaluation is capped by --eval-episodes of the real env);
+- world-model training steps per second (world_model.py's loss and fused Adam, 7 members x 256), both ways;
 - `rollout_floor_s`, `sac_floor_s`: the two big phases' FLOPs at the fp32 ceilings, the fastest they could be here.
 """
 
@@ -175,6 +176,24 @@ if __name__ == "__main__":
         if path:
             results[f"rollout_{path}speedup"] = results[f"rollout_{path}transitions_per_s"] / results["rollout_transitions_per_s"]
     results["rollout_gflops"] = per_step * results["rollout_transitions_per_s"] / 1e9
+
+    # world-model training (world_model.py): steps per second of 7 members x 256, both ways
+    wm = load_variant("world_model")
+    ensemble = wm.GaussianEnsemble(obs_dim, act_dim).to(device)
+    wm_optimizer = torch.optim.Adam(ensemble.parameters(), lr=1e-3, fused=True)
+    wm_batch = (torch.randn(7, 256, obs_dim, device=device), torch.randn(7, 256, act_dim, device=device),
+                torch.randn(7, 256, obs_dim, device=device))
+
+    def world_model_step():
+        loss = wm.gaussian_nll(ensemble, *wm_batch)
+        wm_optimizer.zero_grad()
+        loss.backward()
+        wm_optimizer.step()
+
+    for path, onednn in paths.items():
+        wm.ONEDNN_GEMMS = onednn
+        results[f"world_model_{path}steps_per_s"] = 1 / min(timed(world_model_step, device, 50) for _ in range(args.repeats))
+    wm.ONEDNN_GEMMS = False
 
     # one iteration, phase by phase, as the main loop runs it
     v.ONEDNN_GEMMS = args.onednn and device.type == "cpu"

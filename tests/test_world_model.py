@@ -207,6 +207,24 @@ def test_cli_end_to_end(tmp_path, hopper_file):
     assert events
 
 
+def test_cli_onednn_trains_like_the_default_path(tmp_path, hopper_file):
+    """One epoch from the same seed with --onednn ends at the default path's weights up to fp32 rounding, and its
+    holdout MSE within 1% member by member."""
+    mse, weights = {}, {}
+    for flags in ([], ["--onednn"]):
+        save = tmp_path / f"model{len(flags)}.pt"
+        out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(save),
+                              "--max-epochs", "1", "--no-cuda", "--output-dir", str(tmp_path / "runs"), *flags],
+                             cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
+        assert out.returncode == 0, out.stderr
+        checkpoint = torch.load(save, weights_only=True)
+        mse[len(flags)], weights[len(flags)] = np.array(checkpoint["holdout_mse"]), checkpoint["state_dict"]
+        assert checkpoint["args"]["onednn"] == bool(flags)
+    assert np.allclose(mse[0], mse[1], rtol=0.01)
+    assert all((weights[0][k] - weights[1][k]).abs().max() < 1e-4 for k in weights[0])
+    assert not all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])  # the oneDNN path did run
+
+
 def test_cli_bad_input_is_one_clean_line(tmp_path):
     out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", str(tmp_path / "nope.hdf5"),
                           "--no-cuda", "--output-dir", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120, env=ONE_THREAD)
