@@ -5,7 +5,8 @@
 Each RUN_DIR is a directory a variant wrote (`{env}-{dataset}__{variant}__{seed}__{time}/progress.csv`). One
 panel per env compares the variants (the paper's figure 2); when the runs cover more than one dataset (world
 models trained on medium-replay and on medium-expert), a second row of panels compares the datasets per variant
-(the paper's figure 1: more coverage, better policies). `--metric eval_return` plots raw returns instead.
+(the paper's figure 1: more coverage, better policies), each dataset's curve the mean over all its runs, every
+variant and seed. `--metric eval_return` plots raw returns instead.
 It also prints each run's final value (the mean of its last three evaluations: single evaluations swing) and
 their mean +- std over seeds per env, dataset and variant.
 """
@@ -57,10 +58,10 @@ def mean_std(curves):
     return np.array(common), values.mean(0), values.std(0)
 
 
-def draw(ax, groups, title, metric):
+def draw(ax, groups, title, metric, unit="seed"):
     for label, curves in sorted(groups.items()):
         x, mean, std = mean_std(curves)
-        ax.plot(x, mean, label=f"{label} ({len(curves)} seed{'s' if len(curves) > 1 else ''})")
+        ax.plot(x, mean, label=f"{label} ({len(curves)} {unit}{'s' if len(curves) > 1 else ''})")
         ax.fill_between(x, mean - std, mean + std, alpha=0.2)
     ax.set_title(title)
     ax.set_xlabel("iteration")
@@ -80,10 +81,10 @@ if __name__ == "__main__":
         for run_env, dataset, variant, iterations, values, _ in runs:
             if run_env == env:
                 by_variant[f"{variant}, {dataset}" if rows > 1 else variant].append((iterations, values))
-                by_dataset[f"{dataset} model, {variant}"].append((iterations, values))
+                by_dataset[f"{dataset} model"].append((iterations, values))
         draw(axes[0, column], by_variant, f"{env}: variants", args.metric)
         if rows > 1:
-            draw(axes[1, column], by_dataset, f"{env}: world-model coverage", args.metric)
+            draw(axes[1, column], by_dataset, f"{env}: world-model coverage (all variants)", args.metric, unit="run")
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     fig.savefig(args.out + ".tmp.png", dpi=120)
@@ -96,3 +97,9 @@ if __name__ == "__main__":
         per_seed = ", ".join(f"{value:.1f} (seed {seed})" for seed, value in seeds)
         over_seeds = np.array([value for _, value in seeds])
         print(f"{env} {dataset} {variant}: final {args.metric} {per_seed}; mean {over_seeds.mean():.1f} +- {over_seeds.std():.1f}")
+    if len(datasets) > 1:
+        for env in envs:
+            for dataset in datasets:
+                pooled = np.array([value for (e, d, _), seeds in finals.items() if (e, d) == (env, dataset) for _, value in seeds])
+                if len(pooled):
+                    print(f"{env} {dataset} model, all variants: final {args.metric} mean {pooled.mean():.1f} +- {pooled.std():.1f} over {len(pooled)} runs")

@@ -33,6 +33,8 @@ def test_plot_results_draws_a_png(tmp_path):
     assert os.listdir(out.parent) == ["curves.png"]
     # the final value is the mean of the last three evaluations, here 40.8 and 41.6
     assert "hopper medium-replay rankirl_rank: final normalized_score 40.8 (seed 1), 41.6 (seed 2); mean 41.2 +- 0.4" in result.stdout
+    # the coverage panel pools each dataset's runs: four per dataset here, finals 40.8 and 41.6 twice
+    assert "hopper medium-expert model, all variants: final normalized_score mean 41.2 +- 0.4 over 4 runs" in result.stdout
     bad = subprocess.run([sys.executable, "scripts/plot_results.py", str(tmp_path), "--out", str(out)], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "not a rankirl run directory" in bad.stderr and "Traceback" not in bad.stderr
