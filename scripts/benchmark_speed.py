@@ -12,10 +12,11 @@ the ratios compare like with like:
 - rollouts: model transitions per second at `--rollout-batch-size` x h with the full penalty, and
   `rollout_efficiency` over the batched-matmul fp32 ceiling, on the default path, with --onednn and with bf16
   matmuls (--bf16-rollouts), and their speed-ups;
-- `iteration_seconds`: one reference-setting iteration (with the --onednn and --bf16-rollouts given here) (hopper, h = 43, 50,000 starts, 1000 SAC updates, a
-  reward update, an evaluation), split by phase, on data and a world model the benchmark makes itself (random
-  hopper transitions and an untrained ensemble: the timings do not depend on what the weights are, since rollouts
-  do the same work whatever terminates and evaluation is capped by --eval-episodes of the real env);
+- `iteration_seconds`: one reference-setting iteration (hopper, h = 43, 50,000 starts, 1000 SAC updates, a
+  reward update, an evaluation) on the paths --onednn and --bf16-rollouts choose, split by phase, on data and a
+  world model the benchmark makes itself (random hopper transitions and an untrained ensemble: the timings do not
+  depend on what the weights are, since rollouts do the same work whatever terminates and evaluation is capped by
+  --eval-episodes of the real env);
 - world-model training steps per second (world_model.py's loss and fused Adam, 7 members x 256), both ways;
 - `rollout_floor_s`, `sac_floor_s`: the two big phases' FLOPs at the fp32 ceilings, the fastest they could be here.
 """
