@@ -135,6 +135,9 @@ class Args:
     """seed of random, numpy, torch and the evaluation episodes"""
     cuda: bool = True
     """use CUDA when available"""
+    cuda_graph_updates: int = 0
+    """on CUDA: run the SAC updates as replays of one captured CUDA graph of this many updates (it must divide
+    --policy-steps), the same kernels without their launch costs; 0: eager"""
     output_dir: str = "runs"
     """runs are written to {output_dir}/{run_name}"""
     save_every: int = 25
@@ -464,6 +467,20 @@ class ModelBuffer:
         return {k: v[index] for k, v in self.data.items()}
 
 
+def sac_batch(dataset: dict, buffer: ModelBuffer, reward_net, batch_size: int, num_real: int, penalty_coef: float) -> dict:
+    """`num_real` dataset transitions and the rest from the model buffer, labelled r(s, a) - lambda * U(s, a) by the
+    current reward net. The dataset's transitions are real: no penalty, and their stored rewards are never read."""
+    device = buffer.data["dones"].device
+    real = torch.randint(len(dataset["observations"]), (num_real,), device=device)
+    fake = buffer.sample(batch_size - num_real)
+    batch = {k: torch.cat([dataset[k][real], fake[k]]) for k in ("observations", "actions", "next_observations")}
+    batch["dones"] = torch.cat([dataset["terminals"][real].float(), fake["dones"]])
+    with torch.no_grad():
+        penalties = torch.cat([torch.zeros(num_real, device=device), fake["penalties"]])
+        batch["rewards"] = reward_net(torch.cat([batch["observations"], batch["actions"]], -1)) - penalty_coef * penalties
+    return batch
+
+
 # ---- SAC (the lower level, eq. 2b) ----
 class Actor(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int = 256):
@@ -532,11 +549,25 @@ def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_
     alpha_loss.backward()
     alpha_optimizer.step()
 
-    with torch.no_grad():
-        for p, p_target in zip(qf.parameters(), qf_target.parameters()):
-            p_target.lerp_(p, args.tau)
+    with torch.no_grad():  # one call for all tensors: one kernel on CUDA, the same lerp_ per tensor on CPU
+        torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
     return dict(qf_loss=qf_loss.detach(), actor_loss=actor_loss.detach(), alpha_loss=alpha_loss.detach(),
                 alpha=alpha, qf_values=q.detach().mean(), entropy=-log_prob.detach().mean())
+
+
+def capture_cuda_graph(fn):
+    """A CUDA graph of fn's kernels, to replay without their launch costs. fn first runs once for real, on a side
+    stream (the warm-up capturing needs); the capture then records without computing.
+    -> (graph, fn's outputs as captured: each replay rewrites them)"""
+    side_stream = torch.cuda.Stream()
+    side_stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side_stream):
+        fn()
+    torch.cuda.current_stream().wait_stream(side_stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        outputs = fn()
+    return graph, outputs
 
 
 # ---- the reward (the upper level) ----
@@ -709,6 +740,11 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     ONEDNN_GEMMS = args.onednn and device.type == "cpu"
+    if args.cuda_graph_updates < 0 or args.cuda_graph_updates and device.type != "cuda":
+        raise SystemExit(f"error: --cuda-graph-updates {args.cuda_graph_updates}: needs a CUDA device and a count >= 1 "
+                         "(0 runs SAC eagerly)")
+    if args.cuda_graph_updates and args.policy_steps % args.cuda_graph_updates:
+        raise SystemExit(f"error: --cuda-graph-updates {args.cuda_graph_updates} must divide --policy-steps {args.policy_steps}")
     if ONEDNN_GEMMS and not (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")):
         raise SystemExit("error: --onednn: this PyTorch build has no oneDNN linear op; run without --onednn")
 
@@ -744,10 +780,12 @@ if __name__ == "__main__":
     qf_target.load_state_dict(qf.state_dict())
     log_alpha = torch.zeros(1, device=device, requires_grad=True)
     target_entropy = -args.target_entropy_scale * act_dim
-    # fused Adam: the same update in one kernel per optimizer (about 10% faster SAC steps on this CPU)
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr, fused=True)
-    q_optimizer = torch.optim.Adam(qf.parameters(), lr=args.q_lr, fused=True)
-    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True)
+    # fused Adam: the same update in one kernel per optimizer (about 10% faster SAC steps on this CPU); capturable
+    # keeps its step counts on the GPU, as a CUDA graph needs
+    graphs = args.cuda_graph_updates > 0
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr, fused=True, capturable=graphs)
+    q_optimizer = torch.optim.Adam(qf.parameters(), lr=args.q_lr, fused=True, capturable=graphs)
+    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True, capturable=graphs)
     reward_net = RewardNet(obs_dim, act_dim).to(device).eval()
     reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=args.reward_lr, weight_decay=args.reward_weight_decay, fused=True)
     buffer = ModelBuffer(args.model_retain_iterations * args.rollout_batch_size * args.rollout_length, obs_dim, act_dim, device)
@@ -787,6 +825,15 @@ if __name__ == "__main__":
 
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
+
+    def policy_updates(num_updates: int) -> dict:
+        """num_updates SAC updates, each on a fresh batch; returns the last one's losses"""
+        for _ in range(num_updates):
+            batch = sac_batch(dataset, buffer, reward_net, args.batch_size, num_real, args.penalty_coef)
+            info = sac_update(batch, actor, qf, qf_target, log_alpha, actor_optimizer, q_optimizer, alpha_optimizer, args, target_entropy)
+        return info
+
+    sac_graph, graph_buffer_size = None, None
     print(f"{run_name}: h {args.rollout_length}, {args.penalty} penalty x {args.penalty_coef}, leader {args.leader}, "
           f"{args.reward_steps} reward steps every {args.reward_every} iterations; logs in {run_dir}")
 
@@ -821,15 +868,19 @@ if __name__ == "__main__":
 
         # Alg. 1 lines 8-9: SAC on r(s, a) - lambda * U(s, a), rewards labelled with the current reward net
         phase_start = time.time()
-        for _ in range(args.policy_steps):
-            real = torch.randint(len(dataset["observations"]), (num_real,), device=device)
-            fake = buffer.sample(args.batch_size - num_real)
-            batch = {k: torch.cat([dataset[k][real], fake[k]]) for k in ("observations", "actions", "next_observations")}
-            batch["dones"] = torch.cat([dataset["terminals"][real].float(), fake["dones"]])
-            with torch.no_grad():  # the dataset's transitions are real: no penalty, and never their stored rewards
-                penalties = torch.cat([torch.zeros(num_real, device=device), fake["penalties"]])
-                batch["rewards"] = reward_net(torch.cat([batch["observations"], batch["actions"]], -1)) - args.penalty_coef * penalties
-            sac_info = sac_update(batch, actor, qf, qf_target, log_alpha, actor_optimizer, q_optimizer, alpha_optimizer, args, target_entropy)
+        if graphs:  # the same updates as replays of a graph of K; a graph has the buffer's size baked into its sampling,
+            # so while the buffer fills each new size gets a new capture, whose warm-up runs the first K updates
+            replays = args.policy_steps // args.cuda_graph_updates
+            if buffer.size != graph_buffer_size:
+                sac_graph = None  # frees the old graph's memory first
+                sac_graph, sac_info = capture_cuda_graph(lambda: policy_updates(args.cuda_graph_updates))
+                graph_buffer_size, replays = buffer.size, replays - 1
+            for _ in range(replays):
+                sac_graph.replay()
+        else:
+            sac_info = policy_updates(args.policy_steps)
+        if device.type == "cuda":
+            torch.cuda.synchronize()  # so that the phase's time is the GPU's, not its launches'
         sac_updates += args.policy_steps
         sac_time = time.time() - phase_start
 

@@ -8,12 +8,14 @@ the ratios compare like with like:
   batched matmul at the rollout shape ([elites, chunk, 200] x [elites, 200, 200]), each through PyTorch's default
   (MKL on CPU) and, on CPU, through oneDNN (the variants' --onednn); the faster of the two is the fp32 ceiling;
 - SAC: updates per second and `sac_efficiency` = the FLOP rate of those updates over the fp32 ceiling, on the
-  default path and with --onednn (`sac_onednn_*`);
+  default path and with --onednn (`sac_onednn_*`), and on CUDA also as replays of a captured CUDA graph of
+  --cuda-graph-updates updates (`sac_graph_*`, the variants' --cuda-graph-updates);
 - rollouts: model transitions per second at `--rollout-batch-size` x h with the full penalty, and
   `rollout_efficiency` over the batched-matmul fp32 ceiling, on the default path, with --onednn and with bf16
   matmuls (--bf16-rollouts), and their speed-ups;
 - `iteration_seconds`: one reference-setting iteration (hopper, h = 43, 50,000 starts, 1000 SAC updates, a
-  reward update, an evaluation) on the paths --onednn and --bf16-rollouts choose, split by phase, on data and a
+  reward update, an evaluation) on the paths --onednn, --bf16-rollouts and, on CUDA, --cuda-graph-updates choose
+  (the graph captured beforehand, as in a run once its model buffer is full), split by phase, on data and a
   world model the benchmark makes itself (random hopper transitions and an untrained ensemble: the timings do not
   depend on what the weights are, since rollouts do the same work whatever terminates and evaluation is capped by
   --eval-episodes of the real env);
@@ -56,6 +58,8 @@ class Args:
     """run the iteration's rollouts with the variants' --bf16-rollouts (every path's rollout speed is always measured)"""
     onednn: bool = False
     """run the iteration with the variants' --onednn (SAC and rollouts are always measured both ways on CPU)"""
+    cuda_graph_updates: int = 50
+    """on CUDA: SAC updates per captured graph, for `sac_graph_*` and the iteration (0: the iteration runs eagerly)"""
     repeats: int = 2
     """timings of SAC and of the rollouts repeated this often, the paths interleaved, and the best kept: on a
     shared machine the hypervisor's steal comes and goes"""
@@ -147,7 +151,15 @@ if __name__ == "__main__":
                      device, args.sac_updates)
 
     seconds = {path: min(sac_seconds(onednn) for _ in range(args.repeats)) for path, onednn in paths.items()}
-    for path in paths:
+    graphs = device.type == "cuda" and args.cuda_graph_updates > 0
+    if graphs:  # the same updates, K to a captured graph, on optimizers that keep their step counts on the GPU
+        optimizers = [torch.optim.Adam(p, lr=3e-4, fused=True, capturable=True) for p in (actor.parameters(), qf.parameters(), [log_alpha])]
+        graph, _ = v.capture_cuda_graph(lambda: [v.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, sac_args, -float(act_dim))
+                                                 for _ in range(args.cuda_graph_updates)])
+        replays = max(1, args.sac_updates // args.cuda_graph_updates)
+        seconds["graph_"] = min(timed(graph.replay, device, replays) for _ in range(args.repeats)) / args.cuda_graph_updates
+        del graph
+    for path in seconds:
         results[f"sac_{path}updates_per_s"] = 1 / seconds[path]
         results[f"sac_{path}gflops"] = sac_flops / seconds[path] / 1e9
         results[f"sac_{path}efficiency"] = results[f"sac_{path}gflops"] / matmul_ceiling
@@ -202,6 +214,8 @@ if __name__ == "__main__":
     reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=1e-4, weight_decay=1e-3, fused=True)
     rank_args = v.Args()
     buffer = v.ModelBuffer(5 * transitions, obs_dim, act_dim, device)
+    dataset = dict(observations=torch.randn(10_000, obs_dim, device=device), actions=torch.rand(10_000, act_dim, device=device) * 2 - 1,
+                   next_observations=torch.randn(10_000, obs_dim, device=device), terminals=torch.zeros(10_000, device=device))
     expert_sa = torch.randn(10, 200, obs_dim + act_dim, device=device)
     expert_mask = torch.ones(10, 200, dtype=torch.bool, device=device)
     phases = {}
@@ -214,12 +228,25 @@ if __name__ == "__main__":
     branch = v.rollout(actor, model, starts, args.rollout_length, v.hopper_done, "max-std", args.bf16_rollouts)
     buffer.add({k: val[branch["mask"]] for k, val in branch.items() if k != "mask"})
     phases["rollout_s"] = time.perf_counter() - start
+
+    def policy_updates(num_updates: int):
+        for _ in range(num_updates):
+            batch = v.sac_batch(dataset, buffer, reward_net, 256, int(256 * sac_args.real_ratio), 5.9)
+            v.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, sac_args, -float(act_dim))
+
+    if graphs:
+        if args.policy_steps % args.cuda_graph_updates:
+            raise SystemExit(f"error: --cuda-graph-updates {args.cuda_graph_updates} must divide --policy-steps {args.policy_steps}")
+        start = time.perf_counter()
+        graph, _ = v.capture_cuda_graph(lambda: policy_updates(args.cuda_graph_updates))
+        torch.cuda.synchronize()
+        results["graph_capture_s"] = time.perf_counter() - start
     start = time.perf_counter()
-    for _ in range(args.policy_steps):
-        fake = buffer.sample(256)
-        with torch.no_grad():
-            fake["rewards"] = reward_net(torch.cat([fake["observations"], fake["actions"]], -1)) - 5.9 * fake["penalties"]
-        v.sac_update(fake, actor, qf, qf_target, log_alpha, *optimizers, sac_args, -float(act_dim))
+    if graphs:
+        for _ in range(args.policy_steps // args.cuda_graph_updates):
+            graph.replay()
+    else:
+        policy_updates(args.policy_steps)
     if device.type == "cuda":
         torch.cuda.synchronize()
     phases["sac_s"] = time.perf_counter() - start

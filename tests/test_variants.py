@@ -322,6 +322,71 @@ def test_bad_input_gives_clean_errors(tmp_path, hopper_file, hopper_expert_file,
     _clean_error(run_script("rankirl_ml", *base, "--rollout-length", "0"), "--rollout-length 0", "at least 1")
     _clean_error(run_script("rankirl_ml", *base, "--real-ratio", "1.5"), "--real-ratio 1.5")
     _clean_error(run_script("rankirl_ml", *base, "--expert-start-ratio", "-0.1"), "--expert-start-ratio -0.1", "[0, 1)")
+    if not torch.cuda.is_available():
+        _clean_error(run_script("rankirl_ml", *base, "--cuda-graph-updates", "5"), "--cuda-graph-updates 5", "needs a CUDA device")
     base[base.index("--num-expert-trajs") + 1] = "3"
     _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path", other),
                  "walker.pt", "walker2d", "not hopper")
+
+
+# ---- CUDA: these run only where a GPU is (CI here has none); one command runs them and the GPU benchmark:
+# python -m pytest tests -k cuda && python scripts/benchmark_speed.py --device cuda --json speed_gpu.json
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+
+def _cuda_sac_run(variant, graph_updates: int, replays: int):
+    """2 x graph_updates SAC updates from seed 0 on the GPU: eagerly (replays = 0) or as the warm-up plus replays of a
+    captured graph, as the main loop runs them"""
+    device = torch.device("cuda")
+    torch.manual_seed(0)
+    dataset = dict(observations=torch.randn(1000, 11, device=device), actions=torch.rand(1000, 3, device=device) * 2 - 1,
+                   next_observations=torch.randn(1000, 11, device=device), terminals=(torch.rand(1000, device=device) < 0.05).float())
+    buffer = variant.ModelBuffer(5000, 11, 3, device)
+    buffer.add(dict(observations=torch.randn(3000, 11, device=device), actions=torch.rand(3000, 3, device=device) * 2 - 1,
+                    next_observations=torch.randn(3000, 11, device=device), dones=torch.zeros(3000, device=device),
+                    penalties=torch.rand(3000, device=device)))
+    actor, qf, qf_target = variant.Actor(11, 3).to(device), variant.TwinQ(11, 3).to(device), variant.TwinQ(11, 3).to(device)
+    qf_target.load_state_dict(qf.state_dict())
+    reward_net = variant.RewardNet(11, 3).to(device).eval()
+    log_alpha = torch.zeros(1, device=device, requires_grad=True)
+    optimizers = [torch.optim.Adam(m, lr=3e-4, fused=True, capturable=True) for m in (actor.parameters(), qf.parameters(), [log_alpha])]
+    args = variant.Args()
+
+    def policy_updates(n):
+        for _ in range(n):
+            info = variant.sac_update(variant.sac_batch(dataset, buffer, reward_net, 256, 12, 1.0), actor, qf, qf_target, log_alpha,
+                                      *optimizers, args, -3.0)
+        return info
+
+    if replays:
+        graph, info = variant.capture_cuda_graph(lambda: policy_updates(graph_updates))
+        for _ in range(replays):
+            graph.replay()
+    else:
+        info = policy_updates(2 * graph_updates)
+    torch.cuda.synchronize()
+    return info, [p.detach().clone() for p in list(actor.parameters()) + list(qf.parameters()) + list(qf_target.parameters())]
+
+
+@needs_cuda
+def test_cuda_graph_sac_updates_match_eager_ones(variant):
+    """Warm-up and one replay of a 10-update graph are 20 updates, with the same batches and noise as 20 eager ones."""
+    (info_eager, params_eager), (info_graph, params_graph) = _cuda_sac_run(variant, 10, 0), _cuda_sac_run(variant, 10, 1)
+    for key in info_eager:
+        assert torch.allclose(info_eager[key], info_graph[key], rtol=1e-4, atol=1e-5), key
+    for a, b in zip(params_eager, params_graph):
+        assert (a - b).abs().max() <= 1e-4 * a.abs().max() + 1e-6
+
+
+@needs_cuda
+def test_cuda_smoke_run_with_cuda_graphs(variant, tmp_path, hopper_file, hopper_expert_file, world_model_file):
+    cuda_smoke = [a for a in SMOKE if a != "--no-cuda"] + ["--cuda", "--cuda-graph-updates", "5"]
+    out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
+                     "--world-model-path", world_model_file, "--output-dir", str(tmp_path), *cuda_smoke)
+    assert out.returncode == 0, out.stderr[-3000:]
+    _, rows = read_progress(tmp_path)
+    assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["sac_updates"]) == 20
+    assert all(np.isfinite(float(r["normalized_score"])) for r in rows)
+    out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
+                     "--world-model-path", world_model_file, "--output-dir", str(tmp_path / "bad"), *cuda_smoke[:-1], "3")
+    _clean_error(out, "--cuda-graph-updates 3", "must divide --policy-steps 10")
