@@ -405,11 +405,13 @@ TERMINATION_FNS = {"hopper": hopper_done, "walker2d": walker2d_done, "halfcheeta
 @torch.no_grad()
 def model_step(model: GaussianEnsemble, obs: torch.Tensor, act: torch.Tensor, penalty: str, bf16: bool = False):
     """s' ~ a random elite per sample; U(s, a) from all elites. [B, obs_dim] -> next_obs [B, obs_dim], U [B]"""
-    # the forward in chunks of 2048 rows keeps the [E, rows, 200] activations in cache: 1.7x faster at 50,000 rows
-    # on this CPU, same numbers; the noise below is still drawn for the whole batch at once. bf16 runs the forward's
-    # matmuls in bfloat16 (the rest stays fp32), the statistics that follow in fp32
+    # on CPU the forward in chunks of 2048 rows keeps the [E, rows, 200] activations in cache: 1.7x faster at 50,000
+    # rows on this CPU, same numbers (a GPU takes the batch whole, in fewer launches); the noise below is still drawn
+    # for the whole batch at once. bf16 runs the forward's matmuls in bfloat16 (the rest stays fp32), the statistics
+    # that follow in fp32
+    rows = 2048 if obs.device.type == "cpu" else len(obs)
     with torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
-        chunks = [model(o, a) for o, a in zip(obs.split(2048), act.split(2048))]
+        chunks = [model(o, a) for o, a in zip(obs.split(rows), act.split(rows))]
     mean, logvar = (torch.cat(x, dim=1).float() for x in zip(*chunks))
     std = torch.exp(0.5 * logvar)  # mean, std: [E, B, obs_dim]
     samples = obs + mean + std * torch.randn_like(mean)
