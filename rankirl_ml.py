@@ -24,6 +24,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
+import warnings
 from dataclasses import asdict, dataclass
 from typing import Literal, Optional
 
@@ -555,15 +556,16 @@ def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_
 
 def capture_cuda_graph(fn):
     """A CUDA graph of fn's kernels, to replay without their launch costs. fn first runs once for real, on a side
-    stream (the warm-up capturing needs); the capture then records without computing.
-    -> (graph, fn's outputs as captured: each replay rewrites them)"""
+    stream (the warm-up capturing needs: lazy initializations must not happen inside a capture); the capture, on the
+    same stream, then records without computing. -> (graph, fn's outputs as captured: each replay rewrites them)"""
     side_stream = torch.cuda.Stream()
     side_stream.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side_stream):
+    with torch.cuda.stream(side_stream), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "This instance was constructed with capturable=True")  # (uncaptured by design)
         fn()
     torch.cuda.current_stream().wait_stream(side_stream)
     graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
+    with torch.cuda.graph(graph, stream=side_stream):
         outputs = fn()
     return graph, outputs
 
