@@ -470,20 +470,6 @@ class ModelBuffer:
         return {k: v[index] for k, v in self.data.items()}
 
 
-def sac_batch(dataset: dict, buffer: ModelBuffer, reward_net, batch_size: int, num_real: int, penalty_coef: float) -> dict:
-    """`num_real` dataset transitions and the rest from the model buffer, labelled r(s, a) - lambda * U(s, a) by the
-    current reward net. The dataset's transitions are real: no penalty, and their stored rewards are never read."""
-    device = buffer.data["dones"].device
-    real = torch.randint(len(dataset["observations"]), (num_real,), device=device)
-    fake = buffer.sample(batch_size - num_real)
-    batch = {k: torch.cat([dataset[k][real], fake[k]]) for k in ("observations", "actions", "next_observations")}
-    batch["dones"] = torch.cat([dataset["terminals"][real].float(), fake["dones"]])
-    with torch.no_grad():
-        penalties = torch.cat([torch.zeros(num_real, device=device), fake["penalties"]])
-        batch["rewards"] = reward_net(torch.cat([batch["observations"], batch["actions"]], -1)) - penalty_coef * penalties
-    return batch
-
-
 # ---- SAC (the lower level, eq. 2b) ----
 class Actor(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int = 256):
@@ -526,6 +512,20 @@ class TwinQ(nn.Module):
         return self.layers[-1](x).squeeze(-1)
 
 
+def sac_batch(dataset: dict, buffer: ModelBuffer, reward_net, batch_size: int, num_real: int, penalty_coef: float) -> dict:
+    """`num_real` dataset transitions and the rest from the model buffer, labelled r(s, a) - lambda * U(s, a) by the
+    current reward net. The dataset's transitions are real: no penalty, and their stored rewards are never read."""
+    device = buffer.data["dones"].device
+    real = torch.randint(len(dataset["observations"]), (num_real,), device=device)
+    fake = buffer.sample(batch_size - num_real)
+    batch = {k: torch.cat([dataset[k][real], fake[k]]) for k in ("observations", "actions", "next_observations")}
+    batch["dones"] = torch.cat([dataset["terminals"][real].float(), fake["dones"]])
+    with torch.no_grad():
+        penalties = torch.cat([torch.zeros(num_real, device=device), fake["penalties"]])
+        batch["rewards"] = reward_net(torch.cat([batch["observations"], batch["actions"]], -1)) - penalty_coef * penalties
+    return batch
+
+
 def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_optimizer, alpha_optimizer, args, target_entropy):
     """One SAC step on a batch whose `rewards` are already labelled. Returns losses as tensors (no host sync)."""
     alpha = log_alpha.exp().detach()
@@ -561,16 +561,19 @@ def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_
 def capture_cuda_graph(fn):
     """A CUDA graph of fn's kernels, to replay without their launch costs. fn first runs once for real, on a side
     stream (the warm-up capturing needs: lazy initializations must not happen inside a capture); the capture, on the
-    same stream, then records without computing. -> (graph, fn's outputs as captured: each replay rewrites them)"""
+    same stream, then records without computing. fn returns a dict of tensors.
+    -> (graph, fn's outputs, which each replay rewrites)"""
     side_stream = torch.cuda.Stream()
     side_stream.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(side_stream), warnings.catch_warnings():
         warnings.filterwarnings("ignore", "This instance was constructed with capturable=True")  # (uncaptured by design)
-        fn()
+        warm_up = fn()
     torch.cuda.current_stream().wait_stream(side_stream)
     graph = torch.cuda.CUDAGraph()
     with torch.cuda.graph(graph, stream=side_stream):
         outputs = fn()
+    for k, v in outputs.items():  # the capture computed nothing: until the first replay, they hold the warm-up's
+        v.copy_(warm_up[k])
     return graph, outputs
 
 

@@ -155,7 +155,7 @@ if __name__ == "__main__":
     if graphs:  # the same updates, K to a captured graph, on optimizers that keep their step counts on the GPU
         optimizers = [torch.optim.Adam(p, lr=3e-4, fused=True, capturable=True) for p in (actor.parameters(), qf.parameters(), [log_alpha])]
         graph, _ = v.capture_cuda_graph(lambda: [v.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, sac_args, -float(act_dim))
-                                                 for _ in range(args.cuda_graph_updates)])
+                                                 for _ in range(args.cuda_graph_updates)][-1])
         replays = max(1, args.sac_updates // args.cuda_graph_updates)
         seconds["graph_"] = min(timed(graph.replay, device, replays) for _ in range(args.repeats)) / args.cuda_graph_updates
         del graph
@@ -229,10 +229,11 @@ if __name__ == "__main__":
     buffer.add({k: val[branch["mask"]] for k, val in branch.items() if k != "mask"})
     phases["rollout_s"] = time.perf_counter() - start
 
-    def policy_updates(num_updates: int):
+    def policy_updates(num_updates: int) -> dict:
         for _ in range(num_updates):
             batch = v.sac_batch(dataset, buffer, reward_net, 256, int(256 * sac_args.real_ratio), 5.9)
-            v.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, sac_args, -float(act_dim))
+            info = v.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, sac_args, -float(act_dim))
+        return info
 
     if graphs:
         if args.policy_steps % args.cuda_graph_updates:

@@ -334,9 +334,9 @@ def test_bad_input_gives_clean_errors(tmp_path, hopper_file, hopper_expert_file,
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 
 
-def _cuda_sac_run(variant, graph_updates: int, replays: int):
-    """2 x graph_updates SAC updates from seed 0 on the GPU: eagerly (replays = 0) or as the warm-up plus replays of a
-    captured graph, as the main loop runs them"""
+def _cuda_sac_run(variant, graph_updates: int, replays: int, graph: bool):
+    """(1 + replays) x graph_updates SAC updates from seed 0 on the GPU, as the main loop runs them: eagerly, or as a
+    captured graph's warm-up and replays"""
     device = torch.device("cuda")
     torch.manual_seed(0)
     dataset = dict(observations=torch.randn(1000, 11, device=device), actions=torch.rand(1000, 3, device=device) * 2 - 1,
@@ -358,20 +358,22 @@ def _cuda_sac_run(variant, graph_updates: int, replays: int):
                                       *optimizers, args, -3.0)
         return info
 
-    if replays:
-        graph, info = variant.capture_cuda_graph(lambda: policy_updates(graph_updates))
+    if graph:
+        sac_graph, info = variant.capture_cuda_graph(lambda: policy_updates(graph_updates))
         for _ in range(replays):
-            graph.replay()
+            sac_graph.replay()
     else:
-        info = policy_updates(2 * graph_updates)
+        info = policy_updates((1 + replays) * graph_updates)
     torch.cuda.synchronize()
     return info, [p.detach().clone() for p in list(actor.parameters()) + list(qf.parameters()) + list(qf_target.parameters())]
 
 
 @needs_cuda
-def test_cuda_graph_sac_updates_match_eager_ones(variant):
-    """Warm-up and one replay of a 10-update graph are 20 updates, with the same batches and noise as 20 eager ones."""
-    (info_eager, params_eager), (info_graph, params_graph) = _cuda_sac_run(variant, 10, 0), _cuda_sac_run(variant, 10, 1)
+@pytest.mark.parametrize("replays", [0, 2])
+def test_cuda_graph_sac_updates_match_eager_ones(variant, replays):
+    """A 10-update graph's warm-up and replays are the updates, batches and noise of as many eager updates: the same
+    losses (the warm-up's until a replay) and weights."""
+    (info_eager, params_eager), (info_graph, params_graph) = (_cuda_sac_run(variant, 10, replays, graph) for graph in (False, True))
     for key in info_eager:
         assert torch.allclose(info_eager[key], info_graph[key], rtol=1e-4, atol=1e-5), key
     for a, b in zip(params_eager, params_graph):
