@@ -230,3 +230,20 @@ def test_cli_bad_input_is_one_clean_line(tmp_path):
                           "--no-cuda", "--output-dir", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120, env=ONE_THREAD)
     assert out.returncode != 0 and "Traceback" not in out.stderr
     assert "nope.hdf5: no such file" in out.stderr.strip().splitlines()[-1]
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cli_on_cuda_trains_and_its_model_loads_on_cpu(tmp_path, hopper_file):
+    """world_model.py on the GPU: one epoch ends near the CPU's holdout MSE, and the file it writes runs on a CPU."""
+    mse = {}
+    for flag in ("--cuda", "--no-cuda"):
+        save = tmp_path / f"model{flag}.pt"
+        out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(save),
+                              "--max-epochs", "1", flag, "--output-dir", str(tmp_path / "runs")],
+                             cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
+        assert out.returncode == 0, out.stderr
+        mse[flag] = np.array(torch.load(save, weights_only=True)["holdout_mse"])
+    assert np.isfinite(mse["--cuda"]).all() and mse["--cuda"].mean() < 1.5 * mse["--no-cuda"].mean()
+    model = load_script("world_model").load_world_model(str(tmp_path / "model--cuda.pt"), "hopper", 11, 3, torch.device("cpu"))
+    mean, logvar = model(torch.zeros(4, 11), torch.zeros(4, 3))
+    assert mean.device.type == "cpu" and mean.shape == (7, 4, 11) and torch.isfinite(logvar).all()
