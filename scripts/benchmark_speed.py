@@ -107,6 +107,8 @@ if __name__ == "__main__":
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("error: --device cuda: no CUDA device here")
+    if device.type == "cuda" and args.cuda_graph_updates and args.policy_steps % args.cuda_graph_updates:  # before minutes of timing
+        raise SystemExit(f"error: --cuda-graph-updates {args.cuda_graph_updates} must divide --policy-steps {args.policy_steps}")
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     v = load_variant("rankirl_rank")
@@ -236,8 +238,6 @@ if __name__ == "__main__":
         return info
 
     if graphs:
-        if args.policy_steps % args.cuda_graph_updates:
-            raise SystemExit(f"error: --cuda-graph-updates {args.cuda_graph_updates} must divide --policy-steps {args.policy_steps}")
         start = time.perf_counter()
         graph, _ = v.capture_cuda_graph(lambda: policy_updates(args.cuda_graph_updates))
         torch.cuda.synchronize()

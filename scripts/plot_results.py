@@ -5,7 +5,8 @@
 Each RUN_DIR is a directory a variant wrote (`{env}-{dataset}__{variant}__{seed}__{time}/progress.csv`). One
 panel per env compares the variants (the paper's figure 2); when the runs cover more than one dataset (world
 models trained on medium-replay and on medium-expert), a second row of panels compares the datasets (the paper's
-figure 1: more coverage, better policies), each dataset's curve the mean over all its runs, every variant and seed. `--metric eval_return` plots raw returns instead.
+figure 1: more coverage, better policies), each dataset's curve the mean over all its runs, every variant and
+seed. `--metric eval_return` plots raw returns instead.
 It also prints each run's final value (the mean of its last three evaluations: single evaluations swing) and
 their mean +- std over seeds per env, dataset and variant.
 """
