@@ -14,6 +14,7 @@ Neither training nor the reward ever reads the dataset's rewards or the true env
 gymnasium env is used for evaluation only.
 """
 
+import copy
 import csv
 import json
 import os
@@ -632,8 +633,11 @@ def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa,
 
 
 # ---- evaluation in the real env (never used for training) ----
-def evaluate(actor: Actor, env_id: str, episodes: int, seed: int, device) -> np.ndarray:
+def evaluate(actor: Actor, env_id: str, episodes: int, seed: int) -> np.ndarray:
     """Returns of `episodes` deterministic episodes (tanh of the mean action), episode i reset with seed + i."""
+    # on a CPU copy: one observation per env step is too little work to pay a GPU's round trip each step, and a
+    # policy trained on a GPU then scores exactly as its checkpoint does on a CPU
+    actor = copy.deepcopy(actor).cpu()
     env = gym.make(env_id)
     returns = np.zeros(episodes)
     for i in range(episodes):
@@ -641,8 +645,8 @@ def evaluate(actor: Actor, env_id: str, episodes: int, seed: int, device) -> np.
         done = False
         while not done:
             with torch.no_grad():
-                action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0]
-            obs, reward, terminated, truncated, _ = env.step(action.cpu().numpy())
+                action = actor.act(torch.as_tensor(obs, dtype=torch.float32)[None])[0]
+            obs, reward, terminated, truncated, _ = env.step(action.numpy())
             returns[i] += reward
             done = terminated or truncated
     env.close()
@@ -879,7 +883,7 @@ if __name__ == "__main__":
 
         if iteration % args.eval_every == 0 or iteration == args.iterations:
             phase_start = time.time()
-            returns = evaluate(actor, args.eval_env_id, args.eval_episodes, args.seed, device)
+            returns = evaluate(actor, args.eval_env_id, args.eval_episodes, args.seed)
             scores = normalized_score(args.env, returns)
             logged.update({"eval/return": returns.mean(), "eval/normalized_score": scores.mean(), "time/eval_s": time.time() - phase_start})
             progress.append(dict(iteration=iteration, sac_updates=sac_updates, wall_time_s=round(time.time() - start_time, 2),

@@ -252,7 +252,7 @@ if __name__ == "__main__":
         torch.cuda.synchronize()
     phases["sac_s"] = time.perf_counter() - start
     start = time.perf_counter()
-    v.evaluate(actor, "Hopper-v4", args.eval_episodes, args.seed, device)
+    v.evaluate(actor, "Hopper-v4", args.eval_episodes, args.seed)
     phases["eval_s"] = time.perf_counter() - start
     results.update(phases)
     results["iteration_seconds"] = sum(phases.values())

@@ -238,7 +238,7 @@ def test_model_buffer_keeps_the_newest(variant):
 def test_evaluation_equals_a_hand_written_rollout(variant):
     torch.manual_seed(0)
     actor = variant.Actor(11, 3)
-    returns = variant.evaluate(actor, "Hopper-v4", 2, seed=5, device="cpu")
+    returns = variant.evaluate(actor, "Hopper-v4", 2, seed=5)
     env = gym.make("Hopper-v4")
     for i in range(2):
         obs, _ = env.reset(seed=5 + i)
@@ -392,3 +392,13 @@ def test_cuda_smoke_run_with_cuda_graphs(variant, tmp_path, hopper_file, hopper_
     out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
                      "--world-model-path", world_model_file, "--output-dir", str(tmp_path / "bad"), *cuda_smoke[:-1], "3")
     _clean_error(out, "--cuda-graph-updates 3", "must divide --policy-steps 10")
+
+
+@needs_cuda
+def test_cuda_trained_actor_scores_as_its_cpu_twin(variant):
+    torch.manual_seed(0)
+    actor = variant.Actor(11, 3)
+    cpu_returns = variant.evaluate(actor, "Hopper-v4", 2, seed=5)
+    actor.cuda()
+    np.testing.assert_array_equal(variant.evaluate(actor, "Hopper-v4", 2, seed=5), cpu_returns)
+    assert next(actor.parameters()).is_cuda  # evaluation leaves the training copy where it was
