@@ -120,8 +120,8 @@ class Args:
     reward_patience: int = 3
     """pal: stop a reward update after this many steps without a lower held-out loss"""
     reward_l2: float = 0.1
-    """c in the ML loss's c * (mean_A r^2 + mean_E r^2): gives the linear loss a minimum, at agent -1/(2c) and
-    expert +1/(2c), so the reward cannot drift to the clamp (0: eq. 3 alone, which drifted there; README)"""
+    """c in the ML loss's c * (mean_A (r - m)^2 + mean_E (r - m)^2), m = 1/(2c): gives the linear loss a minimum,
+    at agent 0 and expert 1/c, so the reward cannot drift to the clamp (0: eq. 3 alone, which drifted there; README)"""
     # evaluation and logging
     eval_every: int = 5
     """iterations between evaluations in the real env"""
@@ -602,7 +602,10 @@ def reward_loss(reward_net: RewardNet, agent_sa, agent_mask, expert_sa, expert_m
     sa [N, H, d], mask [N, H] -> (loss, mean agent reward, mean expert reward)"""
     agent, expert = agent_sa[agent_mask], expert_sa[expert_mask]
     r_agent, r_expert = reward_net(torch.cat([agent, expert])).split([len(agent), len(expert)])
-    l2 = args.reward_l2 * (r_agent.pow(2).mean() + r_expert.pow(2).mean())
+    # centred at m = 1/(2c), not 0, so that the agent's optimum is 0, not -1/(2c): with negative rewards where the
+    # agent goes, ending the episode (value 0) beats living, and on Hopper the policy learned to fall (README)
+    centre = 0.5 / args.reward_l2 if args.reward_l2 > 0 else 0.0
+    l2 = args.reward_l2 * ((r_agent - centre).pow(2).mean() + (r_expert - centre).pow(2).mean())
     return r_agent.mean() - r_expert.mean() + l2, r_agent.mean(), r_expert.mean()
 
 

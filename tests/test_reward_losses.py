@@ -113,21 +113,21 @@ def test_one_ml_step_raises_expert_reward_relative_to_agent():
     assert info["reward_loss"].item() == pytest.approx(info["agent_mean"].item() - info["expert_mean"].item())
 
 
-def test_reward_l2_gives_the_ml_loss_its_minimum_at_plus_minus_one_over_2c():
+def test_reward_l2_gives_the_ml_loss_its_minimum_at_agent_0_and_expert_1_over_c():
     agent, agent_mask, expert, expert_mask = fixed_trajectories()
     constant = lambda value: (lambda sa: torch.full((len(sa),), value))
-    args = ml.Args(reward_l2=0.1)
-    loss = ml.reward_loss(constant(2.0), agent, agent_mask, expert, expert_mask, args)[0]
-    assert loss.item() == pytest.approx(0.1 * 8.0)  # the ML part is 0 for a constant reward
+    loss = ml.reward_loss(constant(2.0), agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.1))[0]
+    assert loss.item() == pytest.approx(0.1 * 2 * (2.0 - 5.0) ** 2)  # the ML part is 0 for a constant reward
     means = {}
-    for c in (0.0, 0.1):
+    for c in (0.0, 0.2):  # 0.2, not the default 0.1, so that the expert's optimum 1/c = 5 lies inside the clamp
         torch.manual_seed(0)
         net = ml.RewardNet(14, 0)
         optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
         info = ml.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 1000, None, ml.Args(reward_l2=c))
         means[c] = info["agent_mean"].item(), info["expert_mean"].item()
     assert means[0.0][0] < -9.5 and means[0.0][1] > 9.5  # no minimum: both run to the clamp
-    assert means[0.1][0] == pytest.approx(-5, abs=0.5) and means[0.1][1] == pytest.approx(5, abs=0.5)
+    # not negative where the agent goes: a negative reward would make ending an episode better than living
+    assert means[0.2][0] == pytest.approx(0, abs=0.3) and means[0.2][1] == pytest.approx(5, abs=0.3)
 
 
 def test_ml_plus_rank_is_the_sum():
