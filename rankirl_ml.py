@@ -71,19 +71,16 @@ class Args:
     rollout_batch_size: int = 50_000
     """start states drawn from the dataset for model rollouts, each iteration"""
     bf16_rollouts: bool = False
-    """run the world model's and the actor's matmuls in bfloat16 during rollouts (autocast): faster rollouts on
-    CPUs with bf16 matmul units (AMX, AVX-512 BF16) and on GPUs; the penalty statistics stay within 1% of fp32 (tests/test_variants.py)"""
+    """bf16 autocast of the world model's and actor's matmuls in rollouts: faster on AMX / AVX-512 BF16 CPUs and GPUs; penalty within 1% of fp32"""
     onednn: bool = False
-    """run the fp32 layers' GEMMs on oneDNN instead of MKL (CPU only): on AMD CPUs, where MKL runs at AVX2 speed, SAC
-    updates and rollouts are faster; the same fp32 arithmetic up to rounding (tests/test_variants.py)"""
+    """fp32 GEMMs on oneDNN instead of MKL (CPU only): faster SAC and rollouts on AMD CPUs, where MKL runs at AVX2 speed; same math up to rounding"""
     model_retain_iterations: int = 5
     """the model buffer keeps the rollouts of this many iterations"""
     real_ratio: float = 0.05
     """fraction of each SAC batch drawn from the dataset instead of model rollouts"""
+    # the expert's states are where the policy must act well, and medium-replay data rarely reaches them
     expert_start_ratio: float = 0.0
-    """fraction of the rollout start states drawn from the expert demonstrations' states (the --reward-horizon steps
-    the reward step uses) instead of D; 0 starts from D only, as MOPO and Offline ML-IRL do. The expert's states are
-    where the policy must act well, and medium-replay data rarely reaches them"""
+    """fraction of rollout starts drawn from the expert demonstrations' first --reward-horizon states, not D; 0: D only, as in MOPO and ML-IRL"""
     # SAC
     iterations: int = 1000
     """iterations of Algorithm 1"""
@@ -115,13 +112,12 @@ class Args:
     reward_every: int = 1
     """iterations between reward updates"""
     reward_steps: Optional[int] = None
-    """gradient steps per reward update (default: pal PAL_REWARD_STEPS of the reward loss, ML 10, Rank and ML + Rank
-    50, a cap with early stopping; ral 5, fixed)"""
+    """gradient steps per reward update (default: pal: PAL_REWARD_STEPS, ML 10, Rank and ML + Rank 50, a cap with early stopping; ral: 5, fixed)"""
     reward_patience: int = 3
     """pal: stop a reward update after this many steps without a lower held-out loss"""
+    # the l2 term gives the linear loss a minimum, so the reward cannot drift to the clamp (eq. 3 alone drifted there; README)
     reward_l2: float = 0.1
-    """c in the ML loss's c * (mean_A (r - m)^2 + mean_E (r - m)^2), m = 1/(2c): gives the linear loss a minimum,
-    at agent 0 and expert 1/c, so the reward cannot drift to the clamp (0: eq. 3 alone, which drifted there; README)"""
+    """c in the ML loss's l2 term c * (mean_A (r - m)^2 + mean_E (r - m)^2), m = 1/(2c), least at agent 0, expert 1/c; 0: eq. 3 alone"""
     # evaluation and logging
     eval_every: int = 5
     """iterations between evaluations in the real env"""
@@ -134,8 +130,7 @@ class Args:
     cuda: bool = True
     """use CUDA when available"""
     cuda_graph_updates: int = 0
-    """on CUDA: run the SAC updates as replays of one captured CUDA graph of this many updates (it must divide
-    --policy-steps), the same kernels without their launch costs; 0: eager"""
+    """on CUDA: run SAC as replays of a captured CUDA graph of this many updates (must divide --policy-steps): no launch costs; 0: eager"""
     output_dir: str = "runs"
     """runs are written to {output_dir}/{run_name}"""
     save_every: int = 25

@@ -63,8 +63,7 @@ class Args:
     max_epochs: Optional[int] = None
     """cap on training epochs (default: train until early stopping)"""
     onednn: bool = False
-    """run the ensemble's fp32 GEMMs on oneDNN instead of MKL (CPU only): faster on AMD CPUs, where MKL runs at
-    AVX2 speed; the same fp32 arithmetic up to rounding"""
+    """the ensemble's fp32 GEMMs on oneDNN instead of MKL (CPU only): faster on AMD CPUs, where MKL runs at AVX2 speed; same math up to rounding"""
     # run
     seed: int = 1
     """seed of random, numpy and torch"""

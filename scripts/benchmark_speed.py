@@ -60,9 +60,9 @@ class Args:
     """run the iteration with the variants' --onednn (SAC and rollouts are always measured both ways on CPU)"""
     cuda_graph_updates: int = 50
     """on CUDA: SAC updates per captured graph, for `sac_graph_*` and the iteration (0: the iteration runs eagerly)"""
+    # on a shared machine the hypervisor's steal comes and goes, so the best of several interleaved timings is kept
     repeats: int = 2
-    """timings of SAC and of the rollouts repeated this often, the paths interleaved, and the best kept: on a
-    shared machine the hypervisor's steal comes and goes"""
+    """timings of SAC and of the rollouts repeated this often, the paths interleaved, and the best kept"""
     seed: int = 1
     """seed of torch and numpy"""
 

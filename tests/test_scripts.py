@@ -92,3 +92,22 @@ def test_benchmark_speed_writes_its_figures(tmp_path):
     assert figures["sac_efficiency"] == figures["sac_gflops"] / max(figures["matmul_gflops"], figures["onednn_matmul_gflops"])
     assert figures["iteration_seconds"] == sum(figures[k] for k in ("reward_s", "rollout_s", "sac_s", "eval_s"))
     assert "sac_efficiency" in result.stdout and figures["cpu"]
+
+
+SCRIPTS_WITH_ARGS = ["rankirl_ml.py", "rankirl_rank.py", "rankirl_ml_rank.py", "world_model.py", "scripts/make_dataset.py",
+                     "scripts/benchmark_speed.py", "scripts/plot_results.py"]
+
+
+def test_flag_docstrings_are_single_lines():
+    # tyro prints a field docstring's line breaks as they are, so a wrapped docstring shows in --help broken mid-sentence
+    import ast
+    broken = []
+    for path in SCRIPTS_WITH_ARGS:
+        tree = ast.parse(open(os.path.join(ROOT, path)).read())
+        args = next(node for node in tree.body if isinstance(node, ast.ClassDef) and node.name == "Args")
+        for field, doc in zip(args.body, args.body[1:]):
+            if isinstance(field, ast.AnnAssign) and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant):
+                assert doc.value.value.strip(), (path, field.target.id)
+                if "\n" in doc.value.value:
+                    broken.append(f"{path}: --{field.target.id.replace('_', '-')}")
+    assert not broken, broken
