@@ -631,13 +631,14 @@ def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa,
 
 
 # ---- evaluation in the real env (never used for training) ----
-def evaluate(actor: Actor, env_id: str, episodes: int, seed: int) -> np.ndarray:
-    """Returns of `episodes` deterministic episodes (tanh of the mean action), episode i reset with seed + i."""
+def evaluate(actor: Actor, env_id: str, episodes: int, seed: int) -> tuple:
+    """Returns and lengths of `episodes` deterministic episodes (tanh of the mean action), episode i reset with
+    seed + i. -> (returns, lengths), arrays of [episodes]"""
     # on a CPU copy: one observation per env step is too little work to pay a GPU's round trip each step, and a
     # policy trained on a GPU then scores exactly as its checkpoint does on a CPU
     actor = copy.deepcopy(actor).cpu()
     env = gym.make(env_id)
-    returns = np.zeros(episodes)
+    returns, lengths = np.zeros(episodes), np.zeros(episodes, dtype=np.int64)
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         done = False
@@ -646,9 +647,10 @@ def evaluate(actor: Actor, env_id: str, episodes: int, seed: int) -> np.ndarray:
                 action = actor.act(torch.as_tensor(obs, dtype=torch.float32)[None])[0]
             obs, reward, terminated, truncated, _ = env.step(action.numpy())
             returns[i] += reward
+            lengths[i] += 1
             done = terminated or truncated
     env.close()
-    return returns
+    return returns, lengths
 
 
 def normalized_score(env: str, returns):
@@ -660,7 +662,7 @@ def normalized_score(env: str, returns):
 def write_csv(path: str, rows: list) -> None:
     """Rewrite the whole file under a temporary name, then rename: a crash never leaves a torn file."""
     with open(path + ".tmp", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(f, fieldnames=list(rows[-1]), restval="")  # rows from an older checkpoint may lack a column
         writer.writeheader()
         writer.writerows(rows)
     os.replace(path + ".tmp", path)
@@ -881,12 +883,14 @@ if __name__ == "__main__":
 
         if iteration % args.eval_every == 0 or iteration == args.iterations:
             phase_start = time.time()
-            returns = evaluate(actor, args.eval_env_id, args.eval_episodes, args.seed)
+            returns, lengths = evaluate(actor, args.eval_env_id, args.eval_episodes, args.seed)
             scores = normalized_score(args.env, returns)
-            logged.update({"eval/return": returns.mean(), "eval/normalized_score": scores.mean(), "time/eval_s": time.time() - phase_start})
+            # short episodes in an env that terminates show a policy that falls, whatever its return
+            logged.update({"eval/return": returns.mean(), "eval/normalized_score": scores.mean(), "eval/episode_length": lengths.mean(),
+                           "time/eval_s": time.time() - phase_start})
             progress.append(dict(iteration=iteration, sac_updates=sac_updates, wall_time_s=round(time.time() - start_time, 2),
                                  eval_return=returns.mean(), eval_return_std=returns.std(), normalized_score=scores.mean(),
-                                 normalized_score_std=scores.std()))
+                                 normalized_score_std=scores.std(), episode_length=lengths.mean()))
             write_csv(os.path.join(run_dir, "progress.csv"), progress)
         for k, v in logged.items():
             writer.add_scalar(k, v, iteration)
@@ -895,7 +899,8 @@ if __name__ == "__main__":
         print(f"iter {iteration}/{args.iterations} | qf {logged['losses/qf_loss']:.3f} actor {logged['losses/actor_loss']:.2f} "
               f"alpha {logged['losses/alpha']:.3f} | reward expert {logged['reward/expert_mean']:.2f} agent "
               f"{logged['reward/agent_mean']:.2f} ({reward_info['steps']} steps) | penalty {logged['model/penalty_mean']:.3f}"
-              + (f" | eval {logged['eval/return']:.0f} score {logged['eval/normalized_score']:.1f}" if "eval/return" in logged else "")
+              + (f" | eval {logged['eval/return']:.0f} score {logged['eval/normalized_score']:.1f} length {logged['eval/episode_length']:.0f}"
+                 if "eval/return" in logged else "")
               + f" | {seconds_per_iteration:.1f} s/iter, {seconds_per_iteration * (args.iterations - iteration) / 60:.1f} min left",
               flush=True)
 
@@ -918,4 +923,5 @@ if __name__ == "__main__":
     writer.close()
     last = progress[-1]
     print(f"final normalized score {last['normalized_score']:.1f} +- {last['normalized_score_std']:.1f} "
-          f"(return {last['eval_return']:.1f} +- {last['eval_return_std']:.1f}, {args.eval_episodes} episodes); run in {run_dir}")
+          f"(return {last['eval_return']:.1f} +- {last['eval_return_std']:.1f}, {args.eval_episodes} episodes of {last['episode_length']:.0f} "
+          f"steps on average); run in {run_dir}")

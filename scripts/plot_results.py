@@ -6,7 +6,7 @@ Each RUN_DIR is a directory a variant wrote (`{env}-{dataset}__{variant}__{seed}
 panel per env compares the variants (the paper's figure 2); when the runs cover more than one dataset (world
 models trained on medium-replay and on medium-expert), a second row of panels compares the datasets (the paper's
 figure 1: more coverage, better policies), each dataset's curve the mean over all its runs, every variant and
-seed. `--metric eval_return` plots raw returns instead.
+seed. `--metric eval_return` plots raw returns instead, `--metric episode_length` the evaluation episodes' mean length.
 It also prints each run's final value (the mean of its last three evaluations: single evaluations swing) and
 their mean +- std over seeds per env, dataset and variant.
 """
@@ -31,8 +31,8 @@ class Args:
     """run directories holding progress.csv"""
     out: str = "results.png"
     """the PNG to write"""
-    metric: Literal["normalized_score", "eval_return"] = "normalized_score"
-    """the progress.csv column to plot"""
+    metric: Literal["normalized_score", "eval_return", "episode_length"] = "normalized_score"
+    """the progress.csv column to plot (episode_length: runs of this project since 2026-12-14)"""
 
 
 def read_run(run_dir: str, metric: str):

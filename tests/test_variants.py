@@ -238,17 +238,18 @@ def test_model_buffer_keeps_the_newest(variant):
 def test_evaluation_equals_a_hand_written_rollout(variant):
     torch.manual_seed(0)
     actor = variant.Actor(11, 3)
-    returns = variant.evaluate(actor, "Hopper-v4", 2, seed=5)
+    returns, lengths = variant.evaluate(actor, "Hopper-v4", 2, seed=5)
     env = gym.make("Hopper-v4")
     for i in range(2):
         obs, _ = env.reset(seed=5 + i)
-        total, done = 0.0, False
+        total, steps, done = 0.0, 0, False
         while not done:
             with torch.no_grad():
                 mean, _ = actor(torch.as_tensor(obs, dtype=torch.float32)[None])
             obs, r, terminated, truncated, _ = env.step(torch.tanh(mean)[0].numpy())
-            total, done = total + r, terminated or truncated
-        assert returns[i] == pytest.approx(total, rel=1e-12)
+            total, steps, done = total + r, steps + 1, terminated or truncated
+        assert returns[i] == pytest.approx(total, rel=1e-12) and lengths[i] == steps
+    assert 0 < lengths.min() and lengths.max() < 1000  # an untrained hopper falls
     np.testing.assert_allclose(variant.normalized_score("hopper", [-20.272305, 3234.3]), [0.0, 100.0])
 
 
@@ -281,6 +282,7 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     run_dir, rows = read_progress(tmp_path)
     assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["sac_updates"]) == 20
     assert all(np.isfinite(float(r["normalized_score"])) and np.isfinite(float(r["eval_return"])) for r in rows)
+    assert all(1 <= float(r["episode_length"]) <= 1000 for r in rows)
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
     with open(os.path.join(run_dir, "args.json")) as f:
         saved = json.load(f)
@@ -398,7 +400,19 @@ def test_cuda_smoke_run_with_cuda_graphs(variant, tmp_path, hopper_file, hopper_
 def test_cuda_trained_actor_scores_as_its_cpu_twin(variant):
     torch.manual_seed(0)
     actor = variant.Actor(11, 3)
-    cpu_returns = variant.evaluate(actor, "Hopper-v4", 2, seed=5)
+    cpu_returns, cpu_lengths = variant.evaluate(actor, "Hopper-v4", 2, seed=5)
     actor.cuda()
-    np.testing.assert_array_equal(variant.evaluate(actor, "Hopper-v4", 2, seed=5), cpu_returns)
+    cuda_returns, cuda_lengths = variant.evaluate(actor, "Hopper-v4", 2, seed=5)
+    np.testing.assert_array_equal(cuda_returns, cpu_returns)
+    np.testing.assert_array_equal(cuda_lengths, cpu_lengths)
     assert next(actor.parameters()).is_cuda  # evaluation leaves the training copy where it was
+
+
+def test_progress_csv_keeps_rows_from_before_a_new_column(variant, tmp_path):
+    # a run resumed from an older checkpoint carries progress rows without the columns added since
+    path = str(tmp_path / "progress.csv")
+    variant.write_csv(path, [dict(iteration=5, eval_return=1.5), dict(iteration=10, eval_return=2.5, episode_length=7.0)])
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    assert rows == [dict(iteration="5", eval_return="1.5", episode_length=""), dict(iteration="10", eval_return="2.5", episode_length="7.0")]
+    assert os.listdir(tmp_path) == ["progress.csv"]
