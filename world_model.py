@@ -328,7 +328,11 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
         for p, best in zip(per_member, best_weights):
             p.copy_(best)
     model.elites.copy_(torch.argsort(best_mse)[: len(model.elites)])
-    return dict(holdout_mse=best_mse.tolist(), epochs=epoch, train_nll=history, holdout_size=num_holdout)
+    # raw MSEs cannot be compared across envs (walker2d's velocity deltas vary 40x more than hopper's): also report
+    # the MSE as a share of the holdout targets' variance, what the mean-only predictor would score
+    target_variance = delta[holdout].var(0, unbiased=False).mean().item()
+    return dict(holdout_mse=best_mse.tolist(), epochs=epoch, train_nll=history, holdout_size=num_holdout,
+                holdout_target_variance=target_variance)
 
 
 def save_world_model(path: str, model: GaussianEnsemble, **info) -> None:
@@ -388,7 +392,9 @@ if __name__ == "__main__":
     elite_mse = [result["holdout_mse"][i] for i in model.elites.tolist()]
     save_world_model(save_path, model, config=config, env=args.env, env_id=env_id, dataset=args.dataset,
                      dataset_path=os.path.abspath(dataset_path), elites=model.elites.tolist(),
-                     holdout_mse=result["holdout_mse"], epochs=result["epochs"], args=asdict(args))
+                     holdout_mse=result["holdout_mse"], holdout_target_variance=result["holdout_target_variance"],
+                     epochs=result["epochs"], args=asdict(args))
     writer.close()
     print(f"trained {result['epochs']} epochs in {(time.time() - start) / 60:.1f} min; elites {model.elites.tolist()} "
-          f"holdout mse {np.mean(elite_mse):.5f} ({', '.join(f'{m:.5f}' for m in elite_mse)}); saved {save_path}")
+          f"holdout mse {np.mean(elite_mse):.5f} ({', '.join(f'{m:.5f}' for m in elite_mse)}), "
+          f"{np.mean(elite_mse) / result['holdout_target_variance']:.1%} of the targets' variance; saved {save_path}")

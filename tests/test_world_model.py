@@ -160,6 +160,8 @@ def test_fit_lowers_nll_and_beats_no_change_baseline(fitted):
     assert len(set(elites.tolist())) == 5
     # elites are the members with the lowest holdout MSE
     assert set(elites.tolist()) == set(np.argsort(result["holdout_mse"])[:5].tolist())
+    # and they beat the constant predictor, whose MSE is the targets' variance, by far
+    assert 0 < min(result["holdout_mse"]) < 0.5 * result["holdout_target_variance"]
 
 
 def test_save_load_predict_round_trip(tmp_path, fitted):
@@ -199,9 +201,9 @@ def test_cli_end_to_end(tmp_path, hopper_file):
     assert out.returncode == 0, out.stderr
     lines = out.stdout.strip().splitlines()
     assert sum(line.startswith("epoch ") for line in lines) == 2 and "left" in lines[-2]
-    assert lines[-1].endswith(f"saved {save}") and "holdout mse" in lines[-1]
+    assert lines[-1].endswith(f"saved {save}") and "holdout mse" in lines[-1] and "of the targets' variance" in lines[-1]
     checkpoint = torch.load(save, weights_only=True)
-    assert {"state_dict", "config", "env", "dataset_path", "elites", "holdout_mse", "args"} <= set(checkpoint)
+    assert {"state_dict", "config", "env", "dataset_path", "elites", "holdout_mse", "holdout_target_variance", "args"} <= set(checkpoint)
     assert len(checkpoint["holdout_mse"]) == 7 and len(checkpoint["elites"]) == 5
     events = [f for root, _, files in os.walk(tmp_path / "runs") for f in files if f.startswith("events.out.tfevents")]
     assert events
