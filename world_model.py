@@ -328,7 +328,7 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
         for p, best in zip(per_member, best_weights):
             p.copy_(best)
     model.elites.copy_(torch.argsort(best_mse)[: len(model.elites)])
-    # raw MSEs cannot be compared across envs (walker2d's velocity deltas vary 40x more than hopper's): also report
+    # raw MSEs cannot be compared across envs (walker2d's velocity deltas vary 25-40x more than hopper's): also report
     # the MSE as a share of the holdout targets' variance, what the mean-only predictor would score
     target_variance = delta[holdout].var(0, unbiased=False).mean().item()
     return dict(holdout_mse=best_mse.tolist(), epochs=epoch, train_nll=history, holdout_size=num_holdout,

@@ -1,5 +1,6 @@
 """scripts/: the plot of learning curves and the learning check's pipeline, at tiny budgets."""
 
+import ast
 import csv
 import json
 import os
@@ -100,7 +101,6 @@ SCRIPTS_WITH_ARGS = ["rankirl_ml.py", "rankirl_rank.py", "rankirl_ml_rank.py", "
 
 def test_flag_docstrings_are_single_lines():
     # tyro prints a field docstring's line breaks as they are, so a wrapped docstring shows in --help broken mid-sentence
-    import ast
     broken = []
     for path in SCRIPTS_WITH_ARGS:
         tree = ast.parse(open(os.path.join(ROOT, path)).read())
