@@ -219,7 +219,11 @@ class EnsembleLinear(nn.Module):
 class GaussianEnsemble(nn.Module):
     """mu_i(s, a), log sigma_i^2(s, a) of the state change, for i = 1..E."""
 
-    WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)  # per layer, as MBPO and Offline ML-IRL use
+    @staticmethod
+    def weight_decays(num_layers: int) -> list:
+        """Per-layer weight decay, the output layer's last: MBPO's and Offline ML-IRL's (2.5e-5, 5e-5, 7.5e-5,
+        7.5e-5, 1e-4) for 4 hidden layers; other depths keep 7.5e-5 for the layers after the second."""
+        return ([2.5e-5, 5e-5] + [7.5e-5] * num_layers)[:num_layers] + [1e-4]
 
     def __init__(self, obs_dim: int, act_dim: int, num_members: int = 7, num_elites: int = 5, hidden_dim: int = 200, num_layers: int = 4):
         super().__init__()
@@ -274,7 +278,7 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
 
     per_member = [p for layer in model.layers for p in (layer.weight, layer.bias)]
     optimizer = torch.optim.Adam(
-        [{"params": [layer.weight], "weight_decay": wd} for layer, wd in zip(model.layers, model.WEIGHT_DECAYS)]
+        [{"params": [layer.weight], "weight_decay": wd} for layer, wd in zip(model.layers, model.weight_decays(len(model.layers) - 1), strict=True)]
         + [{"params": [layer.bias for layer in model.layers] + [model.max_logvar, model.min_logvar], "weight_decay": 0.0}],
         lr=args.learning_rate,
         fused=True,  # one kernel for all parameters

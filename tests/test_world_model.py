@@ -131,6 +131,20 @@ def test_weights_are_vectorized():
     assert not any(isinstance(m, torch.nn.Linear) for m in model.modules())
 
 
+@pytest.mark.parametrize("num_layers", [2, 4, 5])
+def test_every_parameter_is_trained_with_its_layer_decay(monkeypatch, hopper_file, num_layers):
+    groups = []
+    real_adam = torch.optim.Adam
+    monkeypatch.setattr(wm.torch.optim, "Adam", lambda params, **kw: groups.extend(params) or real_adam(params, **kw))
+    model = wm.GaussianEnsemble(11, 3, num_layers=num_layers)
+    wm.fit_world_model(model, wm.load_dataset(hopper_file, "Hopper-v4"), fit_args(max_epochs=1), "cpu")
+    optimized = [id(p) for g in groups for p in g["params"]]
+    assert sorted(optimized) == sorted(id(p) for p in model.parameters())  # each once, none left out
+    decays = [g["weight_decay"] for g in groups if g["weight_decay"] > 0]
+    assert decays == wm.GaussianEnsemble.weight_decays(num_layers) and len(decays) == num_layers + 1
+    assert wm.GaussianEnsemble.weight_decays(4) == [2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4]  # MBPO's, Offline ML-IRL's
+
+
 def test_onednn_gradients_match_the_default_path(monkeypatch):
     """--onednn sends each member's GEMMs to oneDNN: the NLL and every gradient agree with baddbmm's to fp32 rounding."""
     torch.manual_seed(0)
