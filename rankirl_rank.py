@@ -636,6 +636,8 @@ def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa,
     held out and the update stops once its loss, measured as the policy will see the reward (eval mode), has
     not fallen for `patience` steps."""
     holdout = torch.rand(agent_mask.shape, device=agent_mask.device) < 0.2 if patience is not None else torch.zeros_like(agent_mask)
+    if patience is not None and not (agent_mask & expert_mask & holdout).any():  # rollouts too short to hold a pair out:
+        holdout, patience = torch.zeros_like(agent_mask), None  # fit on all, since an empty held-out loss is NaN
     best, since_best = float("inf"), 0
     for step in range(1, steps + 1):
         reward_net.train()

@@ -94,6 +94,16 @@ def test_pal_update_stops_early_on_the_held_out_loss():
     assert 3 < info["steps"] < 2000
 
 
+@pytest.mark.parametrize("module", [ml, rank, ml_rank])
+def test_pal_update_without_a_held_out_pair_fits_on_all_steps(module, monkeypatch):
+    agent, agent_mask, expert, expert_mask = fixed_trajectories()
+    real_rand = torch.rand
+    monkeypatch.setattr(torch, "rand", lambda *a, **k: real_rand(*a, **k) + 1)  # a draw that holds no step out
+    net = module.RewardNet(14, 0)
+    info = module.update_reward(net, torch.optim.Adam(net.parameters()), agent, agent_mask, expert, expert_mask, 20, 3, module.Args())
+    assert info["steps"] == 20 and torch.isfinite(info["reward_loss"])  # not stopped by a NaN held-out loss
+
+
 def test_one_ml_step_raises_expert_reward_relative_to_agent():
     torch.manual_seed(0)
     agent, agent_mask, expert, expert_mask = fixed_trajectories()
