@@ -65,6 +65,10 @@ class Args:
     """uncertainty U(s, a) (default per task, see TASK_DEFAULTS)"""
     penalty_coef: Optional[float] = None
     """lambda in r(s, a) - lambda * U(s, a) (default per task)"""
+    # MOPO's and Offline ML-IRL's code take U over all members, next states from the elites only; over all, U came out
+    # 5-12% larger on hopper and walker2d rollouts (as a lambda 5-12% larger would) for 7/5 of the model's compute
+    penalty_members: Literal["elites", "all"] = "elites"
+    """ensemble members U(s, a) is taken over: the elites, which also make the next states, or all of them"""
     rollout_length: Optional[int] = None
     """model rollout horizon h (default per task)"""
     rollout_batch_size: int = 50_000
@@ -313,7 +317,7 @@ class Linear(nn.Linear):
         return OneDNNLinear.apply(x, self.weight, self.bias) if use_onednn(x) else F.linear(x, self.weight, self.bias)
 
 
-# ---- the world model: copied from world_model.py; rollouts use only the elites ----
+# ---- the world model: copied from world_model.py; next states come from the elites only ----
 class EnsembleLinear(nn.Module):
     """E independent linear layers applied as one batched matmul: weight [E, in, out]."""
 
@@ -355,7 +359,7 @@ class GaussianEnsemble(nn.Module):
         return mean, logvar
 
 
-def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device, dataset_path: str) -> GaussianEnsemble:
+def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device, dataset_path: str, penalty_members: str = "elites") -> GaussianEnsemble:
     if not os.path.isfile(path):
         raise SystemExit(f"error: {path}: no world model there; train one with world_model.py")
     try:
@@ -372,9 +376,11 @@ def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device, da
         print(f"warning: {path} was trained on {checkpoint['dataset_path']}, not on this run's {os.path.abspath(dataset_path)}")
     model = GaussianEnsemble(**config).to(device)
     model.load_state_dict(checkpoint["state_dict"])
-    for layer in model.layers:  # MBPO/MOPO roll out with the elites only: drop the other members
-        layer.weight = nn.Parameter(layer.weight[model.elites])
-        layer.bias = nn.Parameter(layer.bias[model.elites])
+    if penalty_members == "elites":  # the other members would never be used: drop them
+        for layer in model.layers:
+            layer.weight = nn.Parameter(layer.weight[model.elites])
+            layer.bias = nn.Parameter(layer.bias[model.elites])
+        model.elites = torch.arange(len(model.elites), device=device)
     return model.eval().requires_grad_(False)
 
 
@@ -401,7 +407,8 @@ TERMINATION_FNS = {"hopper": hopper_done, "walker2d": walker2d_done, "halfcheeta
 # ---- the conservative MDP (eq. 2b): model steps with uncertainty U(s, a), and rollouts ----
 @torch.no_grad()
 def model_step(model: GaussianEnsemble, obs: torch.Tensor, act: torch.Tensor, penalty: str, bf16: bool = False):
-    """s' ~ a random elite per sample; U(s, a) from all elites. [B, obs_dim] -> next_obs [B, obs_dim], U [B]"""
+    """s' ~ a random elite per sample (as MBPO and MOPO); U(s, a) from all members the model holds (the elites, unless
+    --penalty-members all). [B, obs_dim] -> next_obs [B, obs_dim], U [B]"""
     # on CPU the forward in chunks of 2048 rows keeps the [E, rows, 200] activations in cache: 1.7x faster at 50,000
     # rows on this CPU, same numbers (a GPU takes the batch whole, in fewer launches); the noise below is still drawn
     # for the whole batch at once. bf16 runs the forward's matmuls in bfloat16 (the rest stays fp32), the statistics
@@ -412,7 +419,7 @@ def model_step(model: GaussianEnsemble, obs: torch.Tensor, act: torch.Tensor, pe
     mean, logvar = (torch.cat(x, dim=1).float() for x in zip(*chunks))
     std = torch.exp(0.5 * logvar)  # mean, std: [E, B, obs_dim]
     samples = obs + mean + std * torch.randn_like(mean)
-    member = torch.randint(len(mean), (len(obs),), device=obs.device)
+    member = model.elites[torch.randint(len(model.elites), (len(obs),), device=obs.device)]
     next_obs = samples[member, torch.arange(len(obs), device=obs.device)]
     if penalty == "max-std":  # MOPO: max_i ||sigma_i(s, a)||_2
         uncertainty = std.norm(dim=-1).amax(0)
@@ -781,7 +788,7 @@ if __name__ == "__main__":
         command += ["--max-epochs", str(args.world_model_max_epochs)] if args.world_model_max_epochs else []
         if subprocess.run(command).returncode != 0:
             raise SystemExit(f"error: world_model.py failed, so there is no world model at {world_model_path}")
-    model = load_world_model(world_model_path, args.env, obs_dim, act_dim, device, dataset_path)
+    model = load_world_model(world_model_path, args.env, obs_dim, act_dim, device, dataset_path, args.penalty_members)
     done_fn = TERMINATION_FNS[args.env]
 
     actor = Actor(obs_dim, act_dim).to(device)

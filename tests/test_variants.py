@@ -34,9 +34,10 @@ def world_model_file(tmp_path_factory, hopper_file):
 class FixedEnsemble(torch.nn.Module):
     """Stands in for the world model: each member predicts a given change and log-variance."""
 
-    def __init__(self, delta, logvar):
+    def __init__(self, delta, logvar, elites=None):
         super().__init__()
         self.delta, self.logvar = torch.as_tensor(delta, dtype=torch.float32), torch.as_tensor(logvar, dtype=torch.float32)
+        self.elites = torch.arange(len(self.delta)) if elites is None else torch.tensor(elites)
 
     def forward(self, obs, act):  # [E, obs_dim] per member -> [E, B, obs_dim]
         shape = (len(self.delta), len(obs), obs.shape[-1])
@@ -61,6 +62,32 @@ def test_penalties_on_a_hand_made_ensemble(variant):
     torch.manual_seed(0)
     u = variant.model_step(model, torch.zeros(20000, 2), torch.zeros(20000, 1), "ensemble-var")[1]
     assert abs(u.mean().item() - (4 + 4 * 2 / 3)) < 0.1  # plus the members' sample spread: E[var of 3 draws] = 2/3 sigma^2
+
+
+def test_next_states_come_from_the_elites_and_u_from_every_member_held(variant):
+    obs, act = torch.zeros(2000, 2), torch.zeros(2000, 1)
+    # member 1 is no elite: far off (100) and wide (std 3, 4); the elites 0 and 2 predict 0 and 2 with tiny sigmas
+    model = FixedEnsemble(torch.tensor([[0.0, 0.0], [100.0, 100.0], [2.0, 2.0]]), torch.tensor([[-40.0] * 2, [2 * np.log(3), 2 * np.log(4)], [-40.0] * 2]), elites=[0, 2])
+    torch.manual_seed(0)
+    next_obs, u = variant.model_step(model, obs, act, "max-std")
+    on_elite = [((next_obs - value).abs() < 1e-6).all(-1) for value in (0.0, 2.0)]
+    assert (on_elite[0] | on_elite[1]).all() and on_elite[0].float().mean().item() == pytest.approx(0.5, abs=0.05)
+    torch.testing.assert_close(u, torch.full((2000,), 5.0))  # the non-elite's sigma counts in U
+
+
+def test_penalty_members_all_keeps_the_ensemble_and_elites_drops_the_rest(variant, world_model_file, hopper_file):
+    load = lambda members: variant.load_world_model(world_model_file, "hopper", 11, 3, torch.device("cpu"), hopper_file, members)
+    elites_only, full = load("elites"), load("all")
+    assert full.layers[0].weight.shape[0] == 7 and len(full.elites) == 5 and len(set(full.elites.tolist())) == 5
+    assert elites_only.layers[0].weight.shape[0] == 5 and elites_only.elites.tolist() == [0, 1, 2, 3, 4]
+    for dropped, kept in zip(elites_only.layers, full.layers):
+        assert torch.equal(dropped.weight, kept.weight[full.elites]) and torch.equal(dropped.bias, kept.bias[full.elites])
+    data = variant.load_dataset(hopper_file, "Hopper-v4")
+    obs, act = torch.as_tensor(data["observations"][:500]), torch.as_tensor(data["actions"][:500])
+    with torch.no_grad():
+        sigma = torch.exp(0.5 * full(obs, act)[1]).norm(dim=-1)  # [7, 500]
+    torch.testing.assert_close(variant.model_step(full, obs, act, "max-std")[1], sigma.amax(0))
+    torch.testing.assert_close(variant.model_step(elites_only, obs, act, "max-std")[1], sigma[full.elites].amax(0))
 
 
 def test_chunked_model_step_equals_the_plain_computation(variant):
@@ -277,7 +304,7 @@ def read_progress(run_root):
 def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_file, hopper_expert_file, world_model_file):
     out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
                      "--world-model-path", world_model_file, "--leader", leader, "--output-dir", str(tmp_path), *SMOKE,
-                     *(["--expert-start-ratio", "0.5"] if leader == "ral" else ["--onednn"]))  # RAL's runs also branch from expert states
+                     *(["--expert-start-ratio", "0.5", "--penalty-members", "all"] if leader == "ral" else ["--onednn"]))  # RAL's runs also branch from expert states
     assert out.returncode == 0, out.stderr[-3000:]
     run_dir, rows = read_progress(tmp_path)
     assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["sac_updates"]) == 20
@@ -286,7 +313,7 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
     with open(os.path.join(run_dir, "args.json")) as f:
         saved = json.load(f)
-    assert saved["onednn"] == (leader == "pal")
+    assert saved["onednn"] == (leader == "pal") and saved["penalty_members"] == ("all" if leader == "ral" else "elites")
     assert saved["leader"] == leader and saved["expert_start_ratio"] == (0.5 if leader == "ral" else 0.0) and saved["rollout_length"] == 43 and saved["penalty"] == "max-std"  # task defaults resolved
     assert saved["reward_steps"] == ({"rankirl_ml": 10}.get(variant.__name__, 50) if leader == "pal" else 5)  # the loss's schedule
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
