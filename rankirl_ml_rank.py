@@ -596,8 +596,9 @@ class RewardNet(nn.Module):
 
 
 # ---- reward loss: maximum likelihood (eq. 3) plus ranking (eq. 5, 6) as a regularizer ----
-# the ranking term gives the loss a minimum (the ML term alone has none): a PAL update fits it up to 50 steps,
-# stopping early on the held-out loss
+# the ranking term gives the loss a minimum (the ML term alone has none), though not at the ranking targets: the ML
+# term's constant pull moves agent and expert by levels / (2 rank_coef), to -3 and 13 (clamped to 10) at the defaults.
+# A PAL update fits it up to 50 steps, stopping early on the held-out loss
 PAL_REWARD_STEPS = 50
 
 

@@ -140,6 +140,17 @@ def test_reward_l2_gives_the_ml_loss_its_minimum_at_agent_0_and_expert_1_over_c(
     assert means[0.2][0] == pytest.approx(0, abs=0.3) and means[0.2][1] == pytest.approx(5, abs=0.3)
 
 
+def test_ml_plus_rank_minimum_is_shifted_below_the_agents_target():
+    """The ML term's constant pull moves each sample's optimum by levels / (2 rank_coef): agent 0 - 1, expert k + 1
+    at 6 levels and rank_coef 3, inside the clamp (at the defaults: agent -3, expert 13 cut to 10)."""
+    agent, agent_mask, expert, expert_mask = fixed_trajectories()
+    torch.manual_seed(0)
+    net = ml_rank.RewardNet(14, 0)
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
+    info = ml_rank.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 1000, None, ml_rank.Args(rank_coef=3.0, rank_k=5.0))
+    assert info["agent_mean"].item() == pytest.approx(-1, abs=0.1) and info["expert_mean"].item() == pytest.approx(6, abs=0.1)
+
+
 def test_ml_plus_rank_is_the_sum():
     agent, agent_mask, expert, expert_mask = fixed_trajectories()
     args = ml_rank.Args(rank_coef=0.5)
