@@ -183,6 +183,8 @@ def download(url: str, path: str) -> None:
                 done += len(chunk)
                 print(f"\rdownloading {url}: {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
         print()
+        if total and done != total:  # a connection closed early ends the read loop as if the file were complete
+            raise OSError(f"got {done} of {total} bytes")
         os.replace(partial, path)
     except (OSError, urllib.error.URLError) as e:
         if os.path.exists(partial):

@@ -3,6 +3,8 @@ import subprocess
 import sys
 
 import h5py
+import http.server
+import threading
 import numpy as np
 import pytest
 import torch
@@ -95,8 +97,11 @@ def test_download_to_temporary_name_then_rename(tmp_path, hopper_file, monkeypat
     name = wm.d4rl_file_name("hopper", "medium-replay")
     os.symlink(hopper_file, source / name)
     monkeypatch.setattr(wm, "D4RL_URL", f"file://{source}/{{file_name}}")
+    renames, real_replace = [], os.replace
+    monkeypatch.setattr(os, "replace", lambda src, dst: renames.append((str(src), str(dst))) or real_replace(src, dst))
     path = wm.find_dataset("hopper", "medium-replay", str(tmp_path / "cache"), None)
     assert path == str(tmp_path / "cache" / "hopper_medium_replay-v2.hdf5")
+    assert renames == [(path + ".part", path)]  # written under the temporary name, then renamed
     assert os.listdir(tmp_path / "cache") == ["hopper_medium_replay-v2.hdf5"]
     assert wm.load_dataset(path, "Hopper-v4")["observations"].shape[1] == 11
 
@@ -107,6 +112,34 @@ def test_failed_download_names_url_and_place(tmp_path, monkeypatch):
         wm.find_dataset("hopper", "expert", str(tmp_path), None)
     _one_line_error(e, "http://127.0.0.1:9/hopper_expert-v2.hdf5", str(tmp_path / "hopper_expert-v2.hdf5"))
     assert os.listdir(tmp_path) == []  # no partial file left
+
+
+@pytest.fixture
+def truncating_server():
+    """An HTTP server that announces 1000 bytes, sends 10 and closes the connection."""
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            self.send_response(200)
+            self.send_header("Content-Length", "1000")
+            self.end_headers()
+            self.wfile.write(b"0123456789")
+
+        def log_message(self, *args):
+            pass
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    yield f"http://127.0.0.1:{server.server_address[1]}"
+    server.shutdown()
+
+
+@pytest.mark.parametrize("script", ["world_model", "rankirl_ml", "rankirl_rank", "rankirl_ml_rank"])
+def test_truncated_download_is_an_error_and_leaves_no_file(tmp_path, truncating_server, script):
+    path = tmp_path / "hopper_expert-v2.hdf5"
+    with pytest.raises(SystemExit) as e:
+        load_script(script).download(f"{truncating_server}/hopper_expert-v2.hdf5", str(path))
+    _one_line_error(e, "got 10 of 1000 bytes", str(path))
+    assert os.listdir(tmp_path) == []  # neither the file nor its .part
 
 
 # ---- the model ----
