@@ -86,11 +86,13 @@ def test_non_finite_loss_stops_with_the_last_good_checkpoint_kept(data_flags, tm
     out = run("rankirl_ml.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path))
     assert out.returncode == 0, out.stderr[-2000:]
     run_dir = only_run_dir(tmp_path)
-    out = run("rankirl_ml.py", *data_flags, "--iterations", "4", "--output-dir", str(tmp_path), "--resume", run_dir, "--penalty-coef", "nan")
+    out = run("rankirl_ml.py", *data_flags, "--iterations", "4", "--output-dir", str(tmp_path), "--resume", run_dir, "--penalty-coef", "nan",
+              "--save-every", "1")  # iteration 3 would checkpoint, were the check not before the save
     assert out.returncode != 0 and "Traceback" not in out.stderr
     last = out.stderr.strip().splitlines()[-1]
     assert "non-finite" in last and "losses/qf_loss" in last and "iteration 3" in last and "checkpoint.pt (iteration 2)" in last
     assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["iteration"] == 2
+    assert [row["iteration"] for row in rows_without_timing(run_dir)] == ["1", "2"]  # no row for the diverged iteration
     assert not os.path.exists(os.path.join(run_dir, "checkpoint.pt.tmp"))
 
 
@@ -100,7 +102,8 @@ def test_resume_refuses_another_run(data_flags, tmp_path):
     run_dir = only_run_dir(tmp_path)
     for script, extra, needle in [("rankirl_rank.py", [], "run of rankirl_ml.py, not rankirl_rank.py"),
                                   ("rankirl_ml.py", ["--dataset", "medium"], "--dataset medium-replay, not medium"),
-                                  ("rankirl_ml.py", ["--seed", "7"], "--seed 1, not 7")]:
+                                  ("rankirl_ml.py", ["--seed", "7"], "--seed 1, not 7"),
+                                  ("rankirl_ml.py", ["--leader", "ral"], "--leader pal, not ral")]:
         out = run(script, *data_flags, *extra, "--iterations", "2", "--output-dir", str(tmp_path), "--resume", run_dir)
         assert out.returncode != 0 and "Traceback" not in out.stderr
         assert needle in out.stderr.strip().splitlines()[-1]

@@ -223,7 +223,12 @@ def test_sac_update_lowers_critic_loss_on_a_fixed_batch(variant):
     args = variant.Args()
     losses = [variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, -3.0)["qf_loss"].item() for _ in range(150)]
     assert np.mean(losses[-10:]) < 0.5 * losses[0], (losses[0], losses[-10:])
-    assert not torch.equal(qf_target.layers[0].weight, qf.layers[0].weight)  # targets trail by Polyak averaging
+    # targets trail by Polyak averaging: target <- target + tau (online - target), after the critic's step
+    before = [p.clone() for p in qf_target.parameters()]
+    variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, -3.0)
+    for old, online, new in zip(before, qf.parameters(), qf_target.parameters()):
+        torch.testing.assert_close(new, old + args.tau * (online - old))
+    assert not torch.equal(qf_target.layers[0].weight, qf.layers[0].weight)
 
 
 def test_twin_critics_are_independent(variant):
@@ -260,6 +265,26 @@ def test_model_buffer_keeps_the_newest(variant):
     assert buffer.size == 5
     assert sorted(buffer.data["observations"][:, 0].tolist()) == [1, 2, 3, 4, 5]
     assert set(buffer.sample(100)["observations"][:, 0].tolist()) <= {1, 2, 3, 4, 5}
+
+
+def test_sac_batch_labels_model_rows_with_the_penalty_and_real_rows_without(variant):
+    n = 40  # dataset row i has observation (1000 + i, 0), terminal at every third; its stored rewards are NaN
+    dataset = dict(observations=torch.stack([1000 + torch.arange(n).float(), torch.zeros(n)], 1), actions=torch.zeros(n, 1),
+                   next_observations=torch.zeros(n, 2), terminals=torch.arange(n) % 3 == 0, rewards=torch.full((n,), float("nan")))
+    buffer = variant.ModelBuffer(30, 2, 1, "cpu")  # model row j: observation (-j, 0), penalty 0.1 j, done at every other
+    j = torch.arange(30)
+    buffer.add(dict(observations=torch.stack([-j.float(), torch.zeros(30)], 1), actions=torch.ones(30, 1), next_observations=torch.zeros(30, 2),
+                    dones=j % 2 == 0, penalties=0.1 * j))
+    reward_net = lambda sa: 2.0 + sa[:, 2]  # r(s, a) = 2 + a: 2 on dataset rows, 3 on model rows
+    torch.manual_seed(0)
+    batch = variant.sac_batch(dataset, buffer, reward_net, 64, 8, penalty_coef=5.0)
+    marker = batch["observations"][:, 0]
+    assert len(marker) == 64 and (marker[:8] >= 1000).all() and (marker[8:] <= 0).all()  # 8 real rows first, then 56 model rows
+    real, model = (marker[:8] - 1000).long(), (-marker[8:]).long()
+    torch.testing.assert_close(batch["rewards"][:8], torch.full((8,), 2.0))  # no penalty, and never the NaN rewards
+    torch.testing.assert_close(batch["rewards"][8:], 3.0 - 5.0 * 0.1 * model.float())  # r - lambda U
+    torch.testing.assert_close(batch["dones"], torch.cat([(real % 3 == 0).float(), (model % 2 == 0).float()]))
+    assert len(set(model.tolist())) > 10  # drawn across the buffer
 
 
 def test_evaluation_equals_a_hand_written_rollout(variant):

@@ -211,6 +211,18 @@ def test_fit_lowers_nll_and_beats_no_change_baseline(fitted):
     assert 0 < min(result["holdout_mse"]) < 0.5 * result["holdout_target_variance"]
 
 
+def test_each_member_keeps_its_best_holdout_weights(fitted, hopper_file):
+    model, result = fitted
+    data = wm.load_dataset(hopper_file, "Hopper-v4")
+    obs, act = torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])
+    torch.manual_seed(0)  # replay the fixture's draws: the model's init, then the holdout split
+    wm.GaussianEnsemble(11, 3)
+    holdout = torch.randperm(len(obs))[: result["holdout_size"]]
+    mse = wm.holdout_mse(model, obs[holdout], act[holdout], torch.as_tensor(data["next_observations"])[holdout] - obs[holdout])
+    torch.testing.assert_close(mse, torch.tensor(result["holdout_mse"]))  # the weights are those of each member's best epoch
+    assert result["epochs"] > 1
+
+
 def test_save_load_predict_round_trip(tmp_path, fitted):
     model, result = fitted
     path = str(tmp_path / "wm" / "hopper.pt")
