@@ -150,12 +150,12 @@ def test_policy_selection_rule(made):
     assert expert["policy_env_steps"] == steps[e] and expert["policy_return"] == returns[e]
     assert medium["policy_env_steps"] <= expert["policy_env_steps"]
     assert medium["policy_return"] <= expert["policy_return"]
-    if e > 0:
-        assert medium["policy_env_steps"] < expert["policy_env_steps"]
-        distance = np.abs(returns[:e] - returns[e] / 3)
-        m = int(np.flatnonzero(steps == medium["policy_env_steps"])[0])
-        assert medium["policy_return"] == returns[m]
-        assert distance[m] == distance.min()
+    assert e > 0  # this seed's best snapshot is not the first, so the medium rule below is checked
+    assert medium["policy_env_steps"] < expert["policy_env_steps"]
+    distance = np.abs(returns[:e] - returns[e] / 3)
+    m = int(np.flatnonzero(steps == medium["policy_env_steps"])[0])
+    assert medium["policy_return"] == returns[m]
+    assert distance[m] == distance.min()
     # medium-expert is labelled with the expert policy and holds medium's rows, then expert's
     me_data, me_attrs = files["medium-expert"]
     assert me_attrs["policy_env_steps"] == expert["policy_env_steps"]

@@ -233,8 +233,14 @@ def test_sac_update_lowers_critic_loss_on_a_fixed_batch(variant):
 
 def test_twin_critics_are_independent(variant):
     qf = variant.TwinQ(11, 3)
-    q = qf(torch.randn(5, 11), torch.randn(5, 3))
+    obs, act = torch.randn(5, 11), torch.randn(5, 3)
+    q = qf(obs, act)
     assert q.shape == (2, 5) and not torch.allclose(q[0], q[1])
+    with torch.no_grad():
+        for p in qf.parameters():  # change the second critic only: the first's values stay put
+            p[1] += 1.0
+    changed = qf(obs, act)
+    assert torch.equal(changed[0], q[0]) and not torch.allclose(changed[1], q[1])
 
 
 def test_rollout_respects_terminations_and_horizon(variant):
