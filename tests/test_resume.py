@@ -12,7 +12,8 @@ import torch
 from conftest import ONE_THREAD, ROOT
 
 FLAGS = ["--env", "hopper", "--policy-steps", "30", "--rollout-batch-size", "64", "--rollout-length", "5", "--eval-every", "1",
-         "--eval-episodes", "1", "--num-expert-trajs", "4", "--reward-horizon", "20", "--no-cuda"]
+         "--eval-episodes", "1", "--num-expert-trajs", "4", "--reward-horizon", "20", "--no-cuda",
+         "--model-retain-iterations", "2"]  # a model buffer of 2 x 64 x 5 rows: it wraps within the 4 iterations
 
 
 @pytest.fixture(scope="module")
