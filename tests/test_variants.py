@@ -321,6 +321,16 @@ def test_expert_trajectories(variant, hopper_expert_file):
         variant.load_expert_trajectories(hopper_expert_file, "Hopper-v4", 100000, 30)
 
 
+def test_expert_trajectories_are_the_files_first_episodes(variant, hopper_file, hopper_episodes):
+    obs, act, mask = variant.load_expert_trajectories(hopper_file, "Hopper-v4", 6, 30)
+    for i, episode in enumerate(hopper_episodes[:6]):
+        n = min(len(episode), 30)
+        assert mask[i].sum() == n
+        np.testing.assert_array_equal(obs[i, :n], np.array([step[0] for step in episode[:n]], np.float32))
+        np.testing.assert_array_equal(act[i, :n], np.array([step[1] for step in episode[:n]], np.float32))
+    assert (mask.sum(1) < 30).any()  # some episodes end early: the split at terminals is exercised
+
+
 def run_script(name, *flags, timeout=300):
     return subprocess.run([sys.executable, f"{name}.py", *flags], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=ONE_THREAD)
 
