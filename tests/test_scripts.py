@@ -1,4 +1,4 @@
-"""scripts/: the plot of learning curves and the learning check's pipeline, at tiny budgets."""
+"""scripts/ at tiny budgets, and what holds across the scripts: one-line flag help, the variants' shared code."""
 
 import ast
 import csv
@@ -111,3 +111,57 @@ def test_flag_docstrings_are_single_lines():
                 if "\n" in doc.value.value:
                     broken.append(f"{path}: --{field.target.id.replace('_', '-')}")
     assert not broken, broken
+
+
+
+def _variant_parts(path, other):
+    """A variant's lines, and those where it may differ from `other`: its docstring, the reward-loss section, and
+    the flags `other` lacks (their fields, comments and checks). Blank lines may differ anywhere."""
+    source = open(os.path.join(ROOT, path)).read()
+    lines, tree = source.splitlines(), ast.parse(source)
+    flags = lambda t: {f.target.id for f in next(n for n in t.body if isinstance(n, ast.ClassDef) and n.name == "Args").body
+                       if isinstance(f, ast.AnnAssign)}
+    own_flags = flags(tree) - flags(ast.parse(open(os.path.join(ROOT, other)).read()))
+    args = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Args")
+    start = next(i for i, line in enumerate(lines, 1) if line.startswith("# ---- reward loss"))
+    end = next(i for i, line in enumerate(lines, 1) if line.startswith("# ---- end of the reward loss"))
+    spans = [(1, tree.body[0].end_lineno), (start, end)]
+    for field, doc in zip(args.body, args.body[1:] + [None]):  # in Args, only its own flags (docstrings, comments)
+        if isinstance(field, ast.AnnAssign) and field.target.id in own_flags:
+            spans.append((field.lineno, doc.end_lineno if isinstance(doc, ast.Expr) else field.end_lineno))
+    spans += [(n, n) for n in range(args.lineno, args.end_lineno + 1) if lines[n - 1].strip().startswith("#")]
+    spans += [(n.lineno, n.end_lineno) for n in ast.walk(tree) if isinstance(n, ast.If)
+              and any(isinstance(a, ast.Attribute) and a.attr in own_flags for a in ast.walk(n.test))]
+    allowed = {n for first, last in spans for n in range(first, last + 1)}
+    return lines, allowed | {n for n, line in enumerate(lines, 1) if not line.strip()}
+
+
+def test_variants_differ_only_in_the_reward_loss_and_its_flags():
+    import difflib
+
+    for a, b in (("rankirl_ml.py", "rankirl_rank.py"), ("rankirl_rank.py", "rankirl_ml_rank.py")):
+        (lines_a, allowed_a), (lines_b, allowed_b) = _variant_parts(a, b), _variant_parts(b, a)
+        outside = []
+        for tag, i1, i2, j1, j2 in difflib.SequenceMatcher(None, lines_a, lines_b, autojunk=False).get_opcodes():
+            if tag != "equal":
+                outside += [f"{a}:{n}" for n in range(i1 + 1, i2 + 1) if n not in allowed_a]
+                outside += [f"{b}:{n}" for n in range(j1 + 1, j2 + 1) if n not in allowed_b]
+        assert not outside, outside  # a shared part changed in one copy only
+
+
+def test_variants_copy_world_models_data_and_model_code_unchanged():
+    import inspect
+    import textwrap
+
+    from conftest import load_script
+
+    code = lambda obj: ast.dump(ast.parse(textwrap.dedent(inspect.getsource(obj))))  # comments aside
+    wm = load_script("world_model")
+    shared = ["d4rl_file_name", "download", "find_dataset", "load_dataset", "EnsembleLinear", "OneDNNLinear", "use_onednn"]
+    for name in ("rankirl_ml", "rankirl_rank", "rankirl_ml_rank"):
+        variant = load_script(name)
+        for obj in shared:
+            assert code(getattr(variant, obj)) == code(getattr(wm, obj)), (name, obj)
+        for method in ("__init__", "forward"):
+            assert code(getattr(variant.GaussianEnsemble, method)) == code(getattr(wm.GaussianEnsemble, method)), (name, method)
+        assert variant.D4RL_URL == wm.D4RL_URL and variant.ENV_IDS == wm.ENV_IDS
