@@ -363,6 +363,29 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     assert sum(line.startswith("iter ") and "min left" in line for line in out.stdout.splitlines()) == 2
 
 
+COUNT_ENV_STEPS = """
+import atexit, runpy, sys
+from gymnasium.envs.mujoco.hopper_v4 import HopperEnv
+steps, step = [0], HopperEnv.step
+HopperEnv.step = lambda self, action: steps.__setitem__(0, steps[0] + 1) or step(self, action)
+atexit.register(lambda: print(f"real env steps: {steps[0]}", file=sys.stderr))
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+def test_the_real_env_is_stepped_only_by_the_evaluations(tmp_path, hopper_file, hopper_expert_file, world_model_file):
+    """The offline premise for the environment: every real step belongs to an evaluation episode."""
+    out = subprocess.run([sys.executable, "-c", COUNT_ENV_STEPS, "rankirl_ml.py", "--env", "hopper", "--dataset-path", hopper_file,
+                          "--expert-dataset-path", hopper_expert_file, "--world-model-path", world_model_file, "--output-dir", str(tmp_path), *SMOKE],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
+    assert out.returncode == 0, out.stderr[-3000:]
+    steps = int(out.stderr.split("real env steps: ")[1].split()[0])
+    _, rows = read_progress(tmp_path)
+    episodes = int(SMOKE[SMOKE.index("--eval-episodes") + 1])
+    assert len(rows) == 2 and steps == round(sum(float(r["episode_length"]) * episodes for r in rows)) > 0
+
+
 def test_trains_the_world_model_when_missing(tmp_path, hopper_file, hopper_expert_file):
     out = run_script("rankirl_ml", "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
                      "--world-model-max-epochs", "1", "--output-dir", str(tmp_path), *SMOKE)
