@@ -356,7 +356,7 @@ def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device) ->
         checkpoint = torch.load(path, map_location=device, weights_only=True)
         config = checkpoint["config"]
     except Exception as e:
-        raise SystemExit(f"error: {path}: not a rankirl world model ({type(e).__name__}: {e})")
+        raise SystemExit(f"error: {path}: not a rankirl world model ({type(e).__name__}); train one with world_model.py")  # torch's text spans lines
     if checkpoint["env"] != env or (config["obs_dim"], config["act_dim"]) != (obs_dim, act_dim):
         raise SystemExit(
             f"error: {path}: world model for {checkpoint['env']} (obs {config['obs_dim']}, act {config['act_dim']}), "

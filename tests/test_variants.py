@@ -398,6 +398,7 @@ def test_trains_the_world_model_when_missing(tmp_path, hopper_file, hopper_exper
 def _clean_error(out, *needles):
     assert out.returncode != 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
     last = out.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: "), last  # the whole message on its last line
     for needle in needles:
         assert needle in last, (needle, last)
 
@@ -417,9 +418,14 @@ def test_bad_input_gives_clean_errors(tmp_path, hopper_file, hopper_expert_file,
     _clean_error(run_script("rankirl_ml", *base, "--expert-start-ratio", "-0.1"), "--expert-start-ratio -0.1", "[0, 1)")
     if not torch.cuda.is_available():
         _clean_error(run_script("rankirl_ml", *base, "--cuda-graph-updates", "5"), "--cuda-graph-updates 5", "needs a CUDA device")
+    _clean_error(run_script("rankirl_rank", *base, "--rank-levels", "1"), "--rank-levels 1", "at least 2")
     base[base.index("--num-expert-trajs") + 1] = "3"
     _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path", other),
                  "walker.pt", "walker2d", "not hopper")
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path", str(corrupt)),
+                 "corrupt.pt", "not a rankirl world model")
 
 
 # ---- CUDA: these run only where a GPU is (CI here has none); one command runs them and the GPU benchmark:

@@ -286,11 +286,16 @@ def test_cli_onednn_trains_like_the_default_path(tmp_path, hopper_file):
     assert not all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])  # the oneDNN path did run
 
 
-def test_cli_bad_input_is_one_clean_line(tmp_path):
+def test_cli_bad_input_is_one_clean_line(tmp_path, hopper_file):
     out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", str(tmp_path / "nope.hdf5"),
                           "--no-cuda", "--output-dir", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120, env=ONE_THREAD)
     assert out.returncode != 0 and "Traceback" not in out.stderr
     assert "nope.hdf5: no such file" in out.stderr.strip().splitlines()[-1]
+    out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--num-elites", "8",
+                          "--no-cuda", "--output-dir", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120, env=ONE_THREAD)
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    assert "--num-elites 8 is more than --num-members 7" in out.stderr.strip().splitlines()[-1]
+    assert not any(name.endswith(".pt") for _, _, names in os.walk(tmp_path) for name in names)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
