@@ -29,22 +29,22 @@ timed() {  # timed NAME COMMAND...: run it and record its wall seconds in $OUT/t
   local name=$1 start
   shift
   start=$(date +%s)
-  "$@" || return  # (set -e does not reach into a function called after ||)
+  "$@" || return  # a failure returns its status to the caller, whose set -e then stops the script
   echo $(( $(cat "$OUT/times/$name" 2>/dev/null || echo 0) + $(date +%s) - start )) > "$OUT/times/$name"
 }
 
 echo "== collecting $ENV_ID data ($SAC_STEPS online SAC steps)"
 [ -f "$OUT/data/${ENV}_expert-v2.hdf5" ] || timed collect $PYTHON scripts/make_dataset.py --env-id "$ENV_ID" --total-steps "$SAC_STEPS" \
   --seed "$SEED" --data-dir "$OUT/data" $COLLECT_FLAGS > "$OUT/collect.log"
-tail -n 5 "$OUT/collect.log"
+[ ! -f "$OUT/collect.log" ] || tail -n 5 "$OUT/collect.log"  # no log: the data was made outside this script
 
 echo "== world model on $ENV medium-replay"
 [ -f "$OUT/runs/world_models/$ENV-medium-replay.pt" ] || timed world_model $PYTHON world_model.py --env "$ENV" --dataset medium-replay \
   --data-dir "$OUT/data" --seed "$SEED" --no-cuda --output-dir "$OUT/runs" $WORLD_MODEL_FLAGS > "$OUT/world_model.log"
-tail -n 1 "$OUT/world_model.log"
+[ ! -f "$OUT/world_model.log" ] || tail -n 1 "$OUT/world_model.log"
 
 run_variant() {  # a variant whose log already ends in its final score is not run again; a stopped one resumes
-  grep -q "^final normalized score" "$OUT/$1.log" 2>/dev/null && return
+  tail -n 1 "$OUT/$1.log" 2>/dev/null | grep -q "^final normalized score" && return
   local run_dir resume=()
   run_dir=$(ls -d "$OUT/runs/$ENV-medium-replay__rankirl_$1__"* 2>/dev/null | tail -n 1 || true)
   [ -n "$run_dir" ] && [ -f "$run_dir/checkpoint.pt" ] && resume=(--resume "$run_dir")
@@ -54,8 +54,13 @@ run_variant() {  # a variant whose log already ends in its final score is not ru
 echo "== variants: $ITERATIONS iterations each, all three at once"
 pids=()
 for v in rank ml ml_rank; do run_variant $v & pids+=($!); done
-for pid in "${pids[@]}"; do wait "$pid"; done  # one by one, so that a failed variant fails the script
-for v in rank ml ml_rank; do tail -n 1 "$OUT/$v.log"; done
+for pid in "${pids[@]}"; do  # a failed variant stops the others (they checkpoint on SIGTERM) and fails the script
+  wait "$pid" || { kill "${pids[@]}" 2>/dev/null; wait; echo "error: a variant failed; see $OUT/*.log" >&2; exit 1; }
+done
+for v in rank ml ml_rank; do  # a variant stopped by a signal exits 0 but has not finished: no summary from it
+  tail -n 1 "$OUT/$v.log" | grep "^final normalized score" \
+    || { echo "error: rankirl_$v.py stopped before its last iteration; rerun this script to resume it" >&2; exit 1; }
+done
 
 $PYTHON - "$OUT" "$ENV" <<'EOF'
 import csv, glob, json, os, sys
@@ -90,4 +95,6 @@ with open(os.path.join(out, "summary.json.tmp"), "w") as f:
 os.replace(os.path.join(out, "summary.json.tmp"), os.path.join(out, "summary.json"))
 print(json.dumps(summary, indent=2))
 EOF
-$PYTHON scripts/plot_results.py "$OUT"/runs/$ENV-medium-replay__rankirl_* --out "$OUT/learning_curves.png" --metric eval_return
+# the runs the summary used, not every run directory there (a crashed first attempt may have left one)
+mapfile -t run_dirs < <($PYTHON -c 'import json, sys; [print(v["run_dir"]) for v in json.load(open(sys.argv[1]))["variants"].values()]' "$OUT/summary.json")
+$PYTHON scripts/plot_results.py "${run_dirs[@]}" --out "$OUT/learning_curves.png" --metric eval_return

@@ -76,6 +76,17 @@ def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
     assert again["variants"]["ml"] == summary["variants"]["ml"]  # finished: not run again
     assert (tmp_path / "times" / "collect").read_text() == collect_seconds
 
+    # data and world model made outside the script (no logs), and an older crashed attempt's run directory left over
+    (tmp_path / "collect.log").unlink()
+    (tmp_path / "world_model.log").unlink()
+    (tmp_path / "runs" / "hopper-medium-replay__rankirl_ml__1__1000000000").mkdir()
+    (tmp_path / "learning_curves.png").unlink()
+    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                            timeout=600, env={**env, "ITERATIONS": "3"})
+    assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-3000:])
+    assert json.loads((tmp_path / "summary.json").read_text())["variants"] == again["variants"]
+    assert (tmp_path / "learning_curves.png").stat().st_size > 0 and "from 3 runs" in result.stdout
+
 
 def test_benchmark_speed_writes_its_figures(tmp_path):
     out = tmp_path / "speed.json"
