@@ -5,7 +5,7 @@
 Uses the variant script's own code (rankirl_rank.py, imported by path) on the chosen device, in one process, so
 the ratios compare like with like:
 - the ceiling: GFLOP/s of a plain fp32 matmul at the SAC layer shape (256 x 256 x 256) and of the ensemble's
-  batched matmul at the rollout shape ([elites, chunk, 200] x [elites, 200, 200]), each through PyTorch's default
+  batched matmul at the rollout shape ([elites, rows, 200] x [elites, 200, 200], rows = 2048 on CPU, the whole batch on a GPU), each through PyTorch's default
   (MKL on CPU) and, on CPU, through oneDNN (the variants' --onednn); the faster of the two is the fp32 ceiling;
 - SAC: updates per second and `sac_efficiency` = the FLOP rate of those updates over the fp32 ceiling, on the
   default path and with --onednn (`sac_onednn_*`), and on CUDA also as replays of a captured CUDA graph of
@@ -123,7 +123,8 @@ if __name__ == "__main__":
     # the ceilings
     a, b = torch.randn(256, 256, device=device), torch.randn(256, 256, device=device)
     results["matmul_gflops"] = 2 * 256**3 / timed(lambda: a @ b, device, 5000) / 1e9
-    chunk = min(args.rollout_batch_size, 2048)  # model_step runs the ensemble in chunks of 2048 rows
+    # the shape model_step runs: on CPU chunks of 2048 rows, on a GPU the whole batch
+    chunk = min(args.rollout_batch_size, 2048) if device.type == "cpu" else args.rollout_batch_size
     x, w = torch.randn(elites, chunk, 200, device=device), torch.randn(elites, 200, 200, device=device)
     bmm_flops = 2 * elites * chunk * 200 * 200
     results["ensemble_bmm_gflops"] = bmm_flops / timed(lambda: torch.bmm(x, w), device, 500) / 1e9
@@ -220,15 +221,19 @@ if __name__ == "__main__":
                    next_observations=torch.randn(10_000, obs_dim, device=device), terminals=torch.zeros(10_000, device=device))
     expert_sa = torch.randn(10, 200, obs_dim + act_dim, device=device)
     expert_mask = torch.ones(10, 200, dtype=torch.bool, device=device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)  # a phase ends when its kernels do
     phases = {}
+    sync()
     start = time.perf_counter()
     agent = v.rollout(actor, model, expert_sa[:, 0, :obs_dim], 200, v.hopper_done, "max-std", args.bf16_rollouts)
     v.update_reward(reward_net, reward_optimizer, torch.cat([agent["observations"], agent["actions"]], -1), agent["mask"],
                     expert_sa, expert_mask, 50, None, rank_args)
+    sync()
     phases["reward_s"] = time.perf_counter() - start
     start = time.perf_counter()
     branch = v.rollout(actor, model, starts, args.rollout_length, v.hopper_done, "max-std", args.bf16_rollouts)
     buffer.add({k: val[branch["mask"]] for k, val in branch.items() if k != "mask"})
+    sync()
     phases["rollout_s"] = time.perf_counter() - start
 
     def policy_updates(num_updates: int) -> dict:
