@@ -5,8 +5,9 @@
 Uses the variant script's own code (rankirl_rank.py, imported by path) on the chosen device, in one process, so
 the ratios compare like with like:
 - the ceiling: GFLOP/s of a plain fp32 matmul at the SAC layer shape (256 x 256 x 256) and of the ensemble's
-  batched matmul at the rollout shape ([elites, rows, 200] x [elites, 200, 200], rows = 2048 on CPU, the whole batch on a GPU), each through PyTorch's default
-  (MKL on CPU) and, on CPU, through oneDNN (the variants' --onednn); the faster of the two is the fp32 ceiling;
+  batched matmul at the rollout shape ([elites, rows, 200] x [elites, 200, 200]; rows: 2048 on CPU, the whole
+  batch on a GPU), each through PyTorch's default (MKL on CPU) and, on CPU, through oneDNN (the variants'
+  --onednn); the faster of the two is the fp32 ceiling;
 - SAC: updates per second and `sac_efficiency` = the FLOP rate of those updates over the fp32 ceiling, on the
   default path and with --onednn (`sac_onednn_*`), and on CUDA also as replays of a captured CUDA graph of
   --cuda-graph-updates updates (`sac_graph_*`, the variants' --cuda-graph-updates);
