@@ -374,6 +374,9 @@ if __name__ == "__main__":
     m = int(np.argmin(np.abs(returns[:e] - returns[e] / 3))) if e > 0 else e
     if e == 0:
         print("warning: the first snapshot is the best one, so medium = expert; train longer", flush=True)
+    elif steps[m] <= args.learning_starts:
+        print(f"warning: the medium snapshot (step {steps[m]}) is from before training began (--learning-starts "
+              f"{args.learning_starts}): medium is an untrained policy; train longer", flush=True)
 
     def load_actor(i):
         policy_actor = Actor(env).to(device)
