@@ -60,6 +60,20 @@ def test_stopped_and_resumed_run_equals_the_unbroken_run(data_flags, unbroken, t
     assert len(unbroken) == 4 and float(unbroken[-1]["eval_return"]) != float(unbroken[0]["eval_return"])
 
 
+@pytest.mark.parametrize("script", ["rankirl_ml.py", "rankirl_ml_rank.py"])
+def test_pal_runs_of_the_other_scripts_resume_exactly(data_flags, tmp_path, script):
+    """The default leader (PAL: early stopping draws a held-out fifth each update) and the other two scripts."""
+    out = run(script, *data_flags, "--iterations", "3", "--output-dir", str(tmp_path / "unbroken"))
+    assert out.returncode == 0, out.stderr[-2000:]
+    unbroken = rows_without_timing(only_run_dir(tmp_path / "unbroken"))
+    out = run(script, *data_flags, "--iterations", "1", "--output-dir", str(tmp_path / "resumed"))
+    assert out.returncode == 0, out.stderr[-2000:]
+    run_dir = only_run_dir(tmp_path / "resumed")
+    out = run(script, *data_flags, "--iterations", "3", "--output-dir", str(tmp_path / "resumed"), "--resume", run_dir)
+    assert out.returncode == 0 and "resumed" in out.stdout, out.stderr[-2000:]
+    assert rows_without_timing(run_dir) == unbroken and len(unbroken) == 3
+
+
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_signal_checkpoints_and_resume_continues_exactly(data_flags, unbroken, tmp_path, signum):
     flags = [*data_flags, "--leader", "ral", "--iterations", "4", "--output-dir", str(tmp_path), "--save-every", "100"]
