@@ -505,6 +505,29 @@ def test_cuda_trained_actor_scores_as_its_cpu_twin(variant):
     assert next(actor.parameters()).is_cuda  # evaluation leaves the training copy where it was
 
 
+def test_a_crash_while_saving_leaves_the_previous_files_intact(variant, tmp_path, monkeypatch):
+    checkpoint, progress = str(tmp_path / "checkpoint.pt"), str(tmp_path / "progress.csv")
+    variant.save_checkpoint(checkpoint, {"iteration": 1})
+    variant.write_csv(progress, [{"iteration": 1, "eval_return": 5.0}])
+
+    def torn_save(state, path):  # half a file, then the process dies
+        open(path, "wb").write(b"partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(variant.torch, "save", torn_save)
+    with pytest.raises(KeyboardInterrupt):
+        variant.save_checkpoint(checkpoint, {"iteration": 2})
+    assert torch.load(checkpoint, weights_only=False) == {"iteration": 1}
+
+    class TornRow(dict):  # a row whose value fails to format halfway through the file
+        def get(self, key, default=None):
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        variant.write_csv(progress, [{"iteration": 1, "eval_return": 5.0}, TornRow(iteration=2, eval_return=6.0)])
+    with open(progress) as f:
+        assert list(csv.DictReader(f)) == [{"iteration": "1", "eval_return": "5.0"}]
+
+
 def test_progress_csv_keeps_rows_from_before_a_new_column(variant, tmp_path):
     # a run resumed from an older checkpoint carries progress rows without the columns added since
     path = str(tmp_path / "progress.csv")
