@@ -2,14 +2,17 @@
 
 import ast
 import csv
+import difflib
+import inspect
 import json
 import os
 import subprocess
 import sys
+import textwrap
 
 import numpy as np
 
-from conftest import ONE_THREAD, ROOT
+from conftest import ONE_THREAD, ROOT, load_script
 
 
 def fake_run(root, env, dataset, variant, seed, scores):
@@ -110,12 +113,16 @@ SCRIPTS_WITH_ARGS = ["rankirl_ml.py", "rankirl_rank.py", "rankirl_ml_rank.py", "
                      "scripts/benchmark_speed.py", "scripts/plot_results.py"]
 
 
+def _args_class(tree):
+    return next(node for node in tree.body if isinstance(node, ast.ClassDef) and node.name == "Args")
+
+
 def test_flag_docstrings_are_single_lines():
     # tyro prints a field docstring's line breaks as they are, so a wrapped docstring shows in --help broken mid-sentence
     broken = []
     for path in SCRIPTS_WITH_ARGS:
         tree = ast.parse(open(os.path.join(ROOT, path)).read())
-        args = next(node for node in tree.body if isinstance(node, ast.ClassDef) and node.name == "Args")
+        args = _args_class(tree)
         for field, doc in zip(args.body, args.body[1:]):
             if isinstance(field, ast.AnnAssign) and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant):
                 assert doc.value.value.strip(), (path, field.target.id)
@@ -130,10 +137,9 @@ def _variant_parts(path, other):
     the flags `other` lacks (their fields, comments and checks). Blank lines may differ anywhere."""
     source = open(os.path.join(ROOT, path)).read()
     lines, tree = source.splitlines(), ast.parse(source)
-    flags = lambda t: {f.target.id for f in next(n for n in t.body if isinstance(n, ast.ClassDef) and n.name == "Args").body
-                       if isinstance(f, ast.AnnAssign)}
+    flags = lambda t: {f.target.id for f in _args_class(t).body if isinstance(f, ast.AnnAssign)}
     own_flags = flags(tree) - flags(ast.parse(open(os.path.join(ROOT, other)).read()))
-    args = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Args")
+    args = _args_class(tree)
     start = next(i for i, line in enumerate(lines, 1) if line.startswith("# ---- reward loss"))
     end = next(i for i, line in enumerate(lines, 1) if line.startswith("# ---- end of the reward loss"))
     spans = [(1, tree.body[0].end_lineno), (start, end)]
@@ -148,8 +154,6 @@ def _variant_parts(path, other):
 
 
 def test_variants_differ_only_in_the_reward_loss_and_its_flags():
-    import difflib
-
     for a, b in (("rankirl_ml.py", "rankirl_rank.py"), ("rankirl_rank.py", "rankirl_ml_rank.py")):
         (lines_a, allowed_a), (lines_b, allowed_b) = _variant_parts(a, b), _variant_parts(b, a)
         outside = []
@@ -161,11 +165,6 @@ def test_variants_differ_only_in_the_reward_loss_and_its_flags():
 
 
 def test_variants_copy_world_models_data_and_model_code_unchanged():
-    import inspect
-    import textwrap
-
-    from conftest import load_script
-
     code = lambda obj: ast.dump(ast.parse(textwrap.dedent(inspect.getsource(obj))))  # comments aside
     wm = load_script("world_model")
     shared = ["d4rl_file_name", "download", "find_dataset", "load_dataset", "EnsembleLinear", "OneDNNLinear", "use_onednn"]

@@ -287,14 +287,12 @@ def test_cli_onednn_trains_like_the_default_path(tmp_path, hopper_file):
 
 
 def test_cli_bad_input_is_one_clean_line(tmp_path, hopper_file):
-    out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", str(tmp_path / "nope.hdf5"),
-                          "--no-cuda", "--output-dir", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120, env=ONE_THREAD)
-    assert out.returncode != 0 and "Traceback" not in out.stderr
-    assert "nope.hdf5: no such file" in out.stderr.strip().splitlines()[-1]
-    out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--num-elites", "8",
-                          "--no-cuda", "--output-dir", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120, env=ONE_THREAD)
-    assert out.returncode != 0 and "Traceback" not in out.stderr
-    assert "--num-elites 8 is more than --num-members 7" in out.stderr.strip().splitlines()[-1]
+    for flags, needle in [(["--dataset-path", str(tmp_path / "nope.hdf5")], "nope.hdf5: no such file"),
+                          (["--dataset-path", hopper_file, "--num-elites", "8"], "--num-elites 8 is more than --num-members 7")]:
+        out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", *flags, "--no-cuda", "--output-dir", str(tmp_path)],
+                             cwd=ROOT, capture_output=True, text=True, timeout=120, env=ONE_THREAD)
+        assert out.returncode != 0 and "Traceback" not in out.stderr
+        assert needle in out.stderr.strip().splitlines()[-1]
     assert not any(name.endswith(".pt") for _, _, names in os.walk(tmp_path) for name in names)
 
 
