@@ -13,7 +13,8 @@ the ratios compare like with like:
   --cuda-graph-updates updates (`sac_graph_*`, the variants' --cuda-graph-updates);
 - rollouts: model transitions per second at `--rollout-batch-size` x h with the full penalty, and
   `rollout_efficiency` over the batched-matmul fp32 ceiling, on the default path, with --onednn and with bf16
-  matmuls (--bf16-rollouts), and their speed-ups;
+  matmuls (--bf16-rollouts), and their speed-ups; bf16 rollouts also over the bf16 batched-matmul ceiling
+  (`ensemble_bf16_gflops`, on AMX where the CPU has it) as `rollout_bf16_efficiency_over_bf16`;
 - `iteration_seconds`: one reference-setting iteration (hopper, h = 43, 50,000 starts, 1000 SAC updates, a
   reward update, an evaluation) on the paths --onednn, --bf16-rollouts and, on CUDA, --cuda-graph-updates choose
   (the graph captured beforehand, as in a run once its model buffer is full), split by phase, on data and a
@@ -133,6 +134,9 @@ if __name__ == "__main__":
         results["onednn_matmul_gflops"] = 2 * 256**3 / timed(lambda: v.onednn_gemm(a, b.t()), device, 5000) / 1e9
         results["onednn_ensemble_gflops"] = bmm_flops / timed(
             lambda: torch.stack([v.onednn_gemm(x_i, w_i.t()) for x_i, w_i in zip(x, w)]), device, 500) / 1e9
+    # bf16 (--bf16-rollouts): oneDNN on CPU, AMX tiles where the CPU has them
+    x16, w16 = x.bfloat16(), w.bfloat16()
+    results["ensemble_bf16_gflops"] = bmm_flops / timed(lambda: torch.bmm(x16, w16), device, 500) / 1e9
     matmul_ceiling = max(results["matmul_gflops"], results.get("onednn_matmul_gflops", 0))
     ensemble_ceiling = max(results["ensemble_bmm_gflops"], results.get("onednn_ensemble_gflops", 0))
 
@@ -193,6 +197,7 @@ if __name__ == "__main__":
         if path:
             results[f"rollout_{path}speedup"] = results[f"rollout_{path}transitions_per_s"] / results["rollout_transitions_per_s"]
     results["rollout_gflops"] = per_step * results["rollout_transitions_per_s"] / 1e9
+    results["rollout_bf16_efficiency_over_bf16"] = per_step * results["rollout_bf16_transitions_per_s"] / 1e9 / results["ensemble_bf16_gflops"]
 
     # world-model training (world_model.py): steps per second of 7 members x 256, both ways
     wm = load_variant("world_model")

@@ -46,7 +46,7 @@ def read_run(run_dir: str, metric: str):
     with open(path) as f:
         rows = list(csv.DictReader(f))
     if not rows or metric not in rows[0]:
-        raise SystemExit(f"error: {path}: no rows with a {metric} column")
+        raise SystemExit(f"error: {path}: no {metric} column, or no rows; pick another --metric")
     iterations, values = np.array([int(r["iteration"]) for r in rows]), np.array([float(r[metric]) for r in rows])
     return env, dataset, parts[1], iterations, values, parts[2]
 

@@ -166,6 +166,8 @@ def test_policy_selection_rule(made):
 @pytest.mark.parametrize("flags, fragment", [
     (["--random-size", "0"], "--random-size"),
     (["--total-steps", "-5"], "--total-steps"),
+    (["--total-steps", "100", "--learning-starts", "100"], "--learning-starts"),
+    (["--total-steps", "100", "--learning-starts", "10", "--snapshot-every", "101"], "--snapshot-every"),
     (["--env-id", "NoSuchEnv-v0"], "NoSuchEnv-v0"),
     (["--env-id", "CartPole-v1"], "Box"),
 ])

@@ -42,6 +42,11 @@ def test_plot_results_draws_a_png(tmp_path):
     bad = subprocess.run([sys.executable, "scripts/plot_results.py", str(tmp_path), "--out", str(out)], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "not a rankirl run directory" in bad.stderr and "Traceback" not in bad.stderr
+    # fake runs have no episode_length column (runs from before 2026-12-14)
+    old = subprocess.run([sys.executable, "scripts/plot_results.py", runs[0], "--metric", "episode_length", "--out", str(out)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert old.returncode != 0 and "Traceback" not in old.stderr
+    assert old.stderr.strip().splitlines()[-1] == f"error: {os.path.join(runs[0], 'progress.csv')}: no episode_length column, or no rows; pick another --metric"
 
 
 def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
@@ -101,7 +106,7 @@ def test_benchmark_speed_writes_its_figures(tmp_path):
     for key in ("sac_updates_per_s", "sac_efficiency", "rollout_efficiency", "rollout_bf16_speedup", "iteration_seconds", "reward_s",
                 "rollout_s", "sac_s", "eval_s", "rollout_floor_s", "sac_floor_s", "onednn_matmul_gflops", "sac_onednn_updates_per_s",
                 "sac_onednn_efficiency", "rollout_onednn_efficiency", "rollout_onednn_speedup", "world_model_steps_per_s",
-                "world_model_onednn_steps_per_s"):
+                "world_model_onednn_steps_per_s", "ensemble_bf16_gflops", "rollout_bf16_efficiency_over_bf16"):
         assert figures[key] > 0, key
     # efficiencies are over the faster library's fp32 ceiling
     assert figures["sac_efficiency"] == figures["sac_gflops"] / max(figures["matmul_gflops"], figures["onednn_matmul_gflops"])

@@ -363,6 +363,43 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     assert sum(line.startswith("iter ") and "min left" in line for line in out.stdout.splitlines()) == 2
 
 
+
+def test_reward_every_expert_starts_and_ral_pairing(tmp_path, hopper_file, hopper_expert_file, world_model_file):
+    """RAL, reward steps every 2nd iteration, half the branches from expert states, h = 1 (so each buffer row is a
+    start state). The main loop is the same line for line in all three scripts (test_scripts.py), so one runs it."""
+    v = load_script("rankirl_rank")
+    n_trajs, batch = 5, 128
+    flags = ["--iterations", "3", "--policy-steps", "5", "--rollout-batch-size", str(batch), "--rollout-length", "1",
+             "--eval-every", "3", "--eval-episodes", "1", "--num-expert-trajs", str(n_trajs), "--no-cuda"]
+    out = run_script("rankirl_rank", "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
+                     "--world-model-path", world_model_file, "--output-dir", str(tmp_path), "--leader", "ral", "--reward-every", "2",
+                     "--expert-start-ratio", "0.5", *flags)
+    assert out.returncode == 0, out.stderr[-3000:]
+    run_dir, _ = read_progress(tmp_path)
+    checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    # reward steps on iterations 1 and 3 only: two rollouts in RAL's history; iteration 2 logs iteration 1's reward figures
+    history = checkpoint["agent_history"]
+    assert len(history) == 2
+    reward_logs = [line.split("| reward ")[1].split(" |")[0] for line in out.stdout.splitlines() if line.startswith("iter ")]
+    assert len(reward_logs) == 3 and reward_logs[1] == reward_logs[0] != reward_logs[2]
+    # RAL pairs history row j with expert trajectory j % N: each rollout's row i starts from expert i's first state
+    expert_obs, _, expert_mask = (torch.as_tensor(x) for x in v.load_expert_trajectories(hopper_expert_file, "Hopper-v4", n_trajs, 200))
+    obs_dim = expert_obs.shape[-1]
+    for agent_sa, agent_mask in history:
+        assert agent_sa.shape[:2] == (n_trajs, 200) and agent_mask[:, 0].all()
+        torch.testing.assert_close(agent_sa[:, 0, :obs_dim], expert_obs[:, 0], rtol=0, atol=0)
+    # branch starts: per iteration, batch / 2 dataset states, then batch / 2 states of the expert's trajectories
+    starts = checkpoint["model_buffer"]["observations"].reshape(3, batch, obs_dim)
+    dataset_states, expert_states = v.load_dataset(hopper_file, "Hopper-v4")["observations"], expert_obs[expert_mask].numpy()
+
+    def rows_in(rows, table):
+        return all((table == row).all(1).any() for row in rows.numpy())
+
+    assert rows_in(starts[:, : batch // 2].reshape(-1, obs_dim), dataset_states)
+    assert rows_in(starts[:, batch // 2 :].reshape(-1, obs_dim), expert_states)
+    assert not rows_in(starts[:, batch // 2 :].reshape(-1, obs_dim)[:1], dataset_states)  # the two sources do not overlap here
+
+
 COUNT_ENV_STEPS = """
 import atexit, runpy, sys
 from gymnasium.envs.mujoco.hopper_v4 import HopperEnv
