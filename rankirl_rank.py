@@ -77,7 +77,7 @@ class Args:
     bf16_rollouts: bool = False
     """bf16 autocast of the world model's and actor's matmuls in rollouts: faster on AMX / AVX-512 BF16 CPUs and GPUs; penalty within 1% of fp32"""
     onednn: bool = False
-    """fp32 GEMMs on oneDNN instead of MKL (CPU only): faster SAC and rollouts on AMD CPUs, where MKL runs at AVX2 speed; same math up to rounding"""
+    """fp32 GEMMs on oneDNN instead of MKL (CPU only): faster SAC and rollouts on AMD CPUs, where MKL runs at AVX2 speed, slower on Intel ones; same math up to rounding"""
     model_retain_iterations: int = 5
     """the model buffer keeps the rollouts of this many iterations"""
     real_ratio: float = 0.05
@@ -282,8 +282,9 @@ def load_expert_trajectories(path: str, env_id: str, num_trajs: int, horizon: in
 # ---- fp32 GEMMs on oneDNN (--onednn) ----
 # PyTorch runs fp32 matmuls on CPU through MKL, which on AMD CPUs runs at about the AVX2 rate even where they have
 # AVX-512: half the FLOP rate of oneDNN, the library PyTorch already uses for bf16 (scripts/benchmark_speed.py
-# measures both).
-# --onednn sends the fp32 layers' GEMMs, forward and backward, to oneDNN: the same fp32 sums in another order.
+# measures both). On Intel CPUs MKL runs at full speed and the per-call cost of oneDNN makes it slower: there,
+# leave it off. --onednn sends the fp32 layers' GEMMs, forward and backward, to oneDNN: the same fp32 sums in
+# another order.
 ONEDNN_GEMMS = False  # set from --onednn
 
 

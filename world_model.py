@@ -63,7 +63,7 @@ class Args:
     max_epochs: Optional[int] = None
     """cap on training epochs (default: train until early stopping)"""
     onednn: bool = False
-    """the ensemble's fp32 GEMMs on oneDNN instead of MKL (CPU only): faster on AMD CPUs, where MKL runs at AVX2 speed; same math up to rounding"""
+    """the ensemble's fp32 GEMMs on oneDNN instead of MKL (CPU only): faster on AMD CPUs, where MKL runs at AVX2 speed, slower on Intel ones; same math up to rounding"""
     # run
     seed: int = 1
     """seed of random, numpy and torch"""
@@ -171,8 +171,9 @@ def load_dataset(path: str, env_id: str) -> dict:
 # ---- fp32 GEMMs on oneDNN (--onednn) ----
 # PyTorch runs fp32 matmuls on CPU through MKL, which on AMD CPUs runs at about the AVX2 rate even where they have
 # AVX-512: half the FLOP rate of oneDNN, the library PyTorch already uses for bf16 (scripts/benchmark_speed.py
-# measures both).
-# --onednn sends the fp32 layers' GEMMs, forward and backward, to oneDNN: the same fp32 sums in another order.
+# measures both). On Intel CPUs MKL runs at full speed and the per-call cost of oneDNN makes it slower: there,
+# leave it off. --onednn sends the fp32 layers' GEMMs, forward and backward, to oneDNN: the same fp32 sums in
+# another order.
 ONEDNN_GEMMS = False  # set from --onednn
 
 
