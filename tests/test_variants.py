@@ -152,8 +152,17 @@ def test_bf16_rollouts_keep_actions_and_penalties_close_to_fp32(variant, world_m
     assert abs(u16.mean() / u32.mean() - 1) < 0.01
 
 
+def count_onednn_gemms(module, monkeypatch) -> list:
+    """Counts the module's oneDNN GEMMs: the proof that --onednn's path ran, as the results cannot be (on some CPUs,
+    Intel's here, MKL and oneDNN sum some of these shapes bit for bit alike)."""
+    calls, gemm = [], module.onednn_gemm
+    monkeypatch.setattr(module, "onednn_gemm", lambda *a: calls.append(1) or gemm(*a))
+    return calls
+
+
 def _sac_step(variant, onednn, monkeypatch):
     monkeypatch.setattr(variant, "ONEDNN_GEMMS", onednn)
+    gemms = count_onednn_gemms(variant, monkeypatch)
     torch.manual_seed(0)
     actor, qf, qf_target = variant.Actor(11, 3), variant.TwinQ(11, 3), variant.TwinQ(11, 3)
     qf_target.load_state_dict(qf.state_dict())
@@ -163,20 +172,19 @@ def _sac_step(variant, onednn, monkeypatch):
                  rewards=torch.randn(256), dones=(torch.rand(256) < 0.1).float())
     losses = [variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, variant.Args(), -3.0) for _ in range(3)]
     grads = [p.grad for p in list(actor.parameters()) + list(qf.parameters())]
+    assert (len(gemms) > 0) == onednn
     return losses, grads, [p.detach().clone() for p in list(actor.parameters()) + list(qf.parameters())]
 
 
 def test_onednn_sac_updates_match_the_default_path(variant, monkeypatch):
     """--onednn changes only which library sums the fp32 GEMMs: over three SAC updates from the same start, losses,
-    gradients and weights agree with the default (MKL) path to fp32 rounding, and they are not bit-identical (the
-    oneDNN path did run)."""
+    gradients and weights agree with the default (MKL) path to fp32 rounding (and the oneDNN path did run)."""
     (loss_mkl, grad_mkl, param_mkl), (loss_dnn, grad_dnn, param_dnn) = (_sac_step(variant, flag, monkeypatch) for flag in (False, True))
     for a, b in zip(loss_mkl, loss_dnn):
         for key in a:
             assert torch.allclose(a[key], b[key], rtol=1e-4, atol=1e-5), key
     for a, b in zip(grad_mkl + param_mkl, grad_dnn + param_dnn):
         assert a.shape == b.shape and (a - b).abs().max() <= 1e-4 * a.abs().max() + 1e-7
-    assert not all(torch.equal(a, b) for a, b in zip(grad_mkl, grad_dnn))
 
 
 def test_onednn_rollouts_and_reward_match_the_default_path(variant, world_model_file, hopper_file, monkeypatch):
@@ -190,17 +198,18 @@ def test_onednn_rollouts_and_reward_match_the_default_path(variant, world_model_
     runs = {}
     for onednn in (False, True):
         monkeypatch.setattr(variant, "ONEDNN_GEMMS", onednn)
+        gemms = count_onednn_gemms(variant, monkeypatch)
         torch.manual_seed(1)
         run = variant.rollout(actor, model, obs, 5, variant.hopper_done, "max-std")
         with torch.no_grad():
             runs[onednn] = run, reward_net(torch.cat([run["observations"], run["actions"]], -1).flatten(0, 1))
+        assert (len(gemms) > 0) == onednn
     (run_mkl, r_mkl), (run_dnn, r_dnn) = runs[False], runs[True]
     assert torch.allclose(run_mkl["penalties"][:, 0], run_dnn["penalties"][:, 0], rtol=1e-4)
     assert torch.allclose(run_mkl["next_observations"][:, 0], run_dnn["next_observations"][:, 0], rtol=1e-4, atol=1e-4)
     assert (run_mkl["mask"] == run_dnn["mask"]).float().mean() > 0.99
     same = (run_mkl["mask"] == run_dnn["mask"]).all(-1).repeat_interleave(5)
     assert torch.allclose(r_mkl[same], r_dnn[same], rtol=1e-3, atol=1e-4)
-    assert not torch.equal(run_mkl["penalties"], run_dnn["penalties"])
 
 
 def test_reward_output_is_clamped(variant):

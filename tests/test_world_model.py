@@ -184,15 +184,18 @@ def test_onednn_gradients_match_the_default_path(monkeypatch):
     model = wm.GaussianEnsemble(11, 3, num_members=7)
     obs, act, delta = torch.randn(7, 256, 11), torch.randn(7, 256, 3), 0.1 * torch.randn(7, 256, 11)
     results = []
+    gemm = wm.onednn_gemm
     for onednn in (False, True):
         monkeypatch.setattr(wm, "ONEDNN_GEMMS", onednn)
+        calls = []  # the proof that the oneDNN path ran: on some CPUs it sums bit for bit as MKL does
+        monkeypatch.setattr(wm, "onednn_gemm", lambda *a, calls=calls: calls.append(1) or gemm(*a))
         model.zero_grad()
         loss = wm.gaussian_nll(model, obs, act, delta)
         loss.backward()
         results.append([loss.detach()] + [p.grad.clone() for p in model.parameters()])
+        assert (len(calls) > 0) == onednn
     for a, b in zip(*results):
         assert (a - b).abs().max() <= 1e-4 * a.abs().max() + 1e-7
-    assert not all(torch.equal(a, b) for a, b in zip(*results))
 
 
 def test_fit_lowers_nll_and_beats_no_change_baseline(fitted):
@@ -268,22 +271,32 @@ def test_cli_end_to_end(tmp_path, hopper_file):
     assert events
 
 
+COUNT_ONEDNN_GEMMS = """
+import atexit, runpy, sys, torch
+calls, op = [0], torch.ops.mkldnn._linear_pointwise
+torch.ops.mkldnn._linear_pointwise = lambda *a: calls.__setitem__(0, calls[0] + 1) or op(*a)
+atexit.register(lambda: print(f"oneDNN GEMMs: {calls[0]}", file=sys.stderr))
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
 def test_cli_onednn_trains_like_the_default_path(tmp_path, hopper_file):
     """One epoch from the same seed with --onednn ends at the default path's weights up to fp32 rounding, and its
     holdout MSE within 1% member by member."""
     mse, weights = {}, {}
     for flags in ([], ["--onednn"]):
         save = tmp_path / f"model{len(flags)}.pt"
-        out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(save),
+        out = subprocess.run([sys.executable, "-c", COUNT_ONEDNN_GEMMS, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(save),
                               "--max-epochs", "1", "--no-cuda", "--output-dir", str(tmp_path / "runs"), *flags],
                              cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
         assert out.returncode == 0, out.stderr
         checkpoint = torch.load(save, weights_only=True)
         mse[len(flags)], weights[len(flags)] = np.array(checkpoint["holdout_mse"]), checkpoint["state_dict"]
         assert checkpoint["args"]["onednn"] == bool(flags)
+        assert (int(out.stderr.split("oneDNN GEMMs: ")[1].split()[0]) > 0) == bool(flags)  # the oneDNN path ran, or did not
     assert np.allclose(mse[0], mse[1], rtol=0.01)
     assert all((weights[0][k] - weights[1][k]).abs().max() < 1e-4 for k in weights[0])
-    assert not all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])  # the oneDNN path did run
 
 
 def test_cli_bad_input_is_one_clean_line(tmp_path, hopper_file):
