@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ONE_THREAD, ROOT, collect_episodes, load_script
+from conftest import ONE_THREAD, ROOT, collect_episodes, count_onednn_gemms, load_script
 
 VARIANTS = ["rankirl_ml", "rankirl_rank", "rankirl_ml_rank"]
 SMOKE = ["--iterations", "2", "--policy-steps", "10", "--rollout-batch-size", "128", "--eval-every", "1",
@@ -150,14 +150,6 @@ def test_bf16_rollouts_keep_actions_and_penalties_close_to_fp32(variant, world_m
     assert (first16 - first32).abs().max() < 0.02 and not torch.equal(first16, first32)
     u32, u16 = (run["penalties"][run["mask"]] for run in (runs[False], runs[True]))
     assert abs(u16.mean() / u32.mean() - 1) < 0.01
-
-
-def count_onednn_gemms(module, monkeypatch) -> list:
-    """Counts the module's oneDNN GEMMs: the proof that --onednn's path ran, as the results cannot be (on some CPUs,
-    Intel's here, MKL and oneDNN sum some of these shapes bit for bit alike)."""
-    calls, gemm = [], module.onednn_gemm
-    monkeypatch.setattr(module, "onednn_gemm", lambda *a: calls.append(1) or gemm(*a))
-    return calls
 
 
 def _sac_step(variant, onednn, monkeypatch):
@@ -370,7 +362,6 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     assert {"actor", "qf", "qf_target", "reward_net", "actor_optimizer", "q_optimizer", "alpha_optimizer", "reward_optimizer"} <= set(checkpoint)
     assert "final normalized score" in out.stdout.strip().splitlines()[-1]
     assert sum(line.startswith("iter ") and "min left" in line for line in out.stdout.splitlines()) == 2
-
 
 
 def test_reward_every_expert_starts_and_ral_pairing(tmp_path, hopper_file, hopper_expert_file, world_model_file):

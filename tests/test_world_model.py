@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ONE_THREAD, ROOT, collect_episodes, load_script, write_d4rl, write_minari
+from conftest import ONE_THREAD, ROOT, collect_episodes, count_onednn_gemms, load_script, write_d4rl, write_minari
 
 wm = load_script("world_model")
 
@@ -184,11 +184,9 @@ def test_onednn_gradients_match_the_default_path(monkeypatch):
     model = wm.GaussianEnsemble(11, 3, num_members=7)
     obs, act, delta = torch.randn(7, 256, 11), torch.randn(7, 256, 3), 0.1 * torch.randn(7, 256, 11)
     results = []
-    gemm = wm.onednn_gemm
     for onednn in (False, True):
         monkeypatch.setattr(wm, "ONEDNN_GEMMS", onednn)
-        calls = []  # the proof that the oneDNN path ran: on some CPUs it sums bit for bit as MKL does
-        monkeypatch.setattr(wm, "onednn_gemm", lambda *a, calls=calls: calls.append(1) or gemm(*a))
+        calls = count_onednn_gemms(wm, monkeypatch)
         model.zero_grad()
         loss = wm.gaussian_nll(model, obs, act, delta)
         loss.backward()
