@@ -23,6 +23,8 @@ the ratios compare like with like:
   --eval-episodes of the real env);
 - world-model training steps per second (world_model.py's loss and fused Adam, 7 members x 256), both ways;
 - `rollout_floor_s`, `sac_floor_s`: the two big phases' FLOPs at the fp32 ceilings, the fastest they could be here.
+- `rollout_silu_floor_s`, `rollout_bf16_silu_floor_s`: the rollouts' model SiLUs at this device's SiLU rate, fp32
+  and bf16: elementwise work that no faster GEMM removes.
 """
 
 import importlib.util
@@ -198,6 +200,11 @@ if __name__ == "__main__":
             results[f"rollout_{path}speedup"] = results[f"rollout_{path}transitions_per_s"] / results["rollout_transitions_per_s"]
     results["rollout_gflops"] = per_step * results["rollout_transitions_per_s"] / 1e9
     results["rollout_bf16_efficiency_over_bf16"] = per_step * results["rollout_bf16_transitions_per_s"] / 1e9 / results["ensemble_bf16_gflops"]
+    # the model's SiLUs (4 hidden layers x 200 per member and transition) at their rate on one chunk, timed alone: a
+    # floor of elementwise work under the rollouts that faster GEMMs (bf16 on AMX) do not lower
+    silus = transitions * elites * 4 * 200
+    results["rollout_silu_floor_s"] = silus / x.numel() * timed(lambda: torch.nn.functional.silu(x), device, 200)
+    results["rollout_bf16_silu_floor_s"] = silus / x16.numel() * timed(lambda: torch.nn.functional.silu(x16), device, 200)
 
     # world-model training (world_model.py): steps per second of 7 members x 256, both ways
     wm = load_variant("world_model")

@@ -106,7 +106,8 @@ def test_benchmark_speed_writes_its_figures(tmp_path):
     for key in ("sac_updates_per_s", "sac_efficiency", "rollout_efficiency", "rollout_bf16_speedup", "iteration_seconds", "reward_s",
                 "rollout_s", "sac_s", "eval_s", "rollout_floor_s", "sac_floor_s", "onednn_matmul_gflops", "sac_onednn_updates_per_s",
                 "sac_onednn_efficiency", "rollout_onednn_efficiency", "rollout_onednn_speedup", "world_model_steps_per_s",
-                "world_model_onednn_steps_per_s", "ensemble_bf16_gflops", "rollout_bf16_efficiency_over_bf16"):
+                "world_model_onednn_steps_per_s", "ensemble_bf16_gflops", "rollout_bf16_efficiency_over_bf16",
+                "rollout_silu_floor_s", "rollout_bf16_silu_floor_s"):
         assert figures[key] > 0, key
     # efficiencies are over the faster library's fp32 ceiling
     assert figures["sac_efficiency"] == figures["sac_gflops"] / max(figures["matmul_gflops"], figures["onednn_matmul_gflops"])
