@@ -117,7 +117,7 @@ class Args:
     reward_steps: Optional[int] = None
     """gradient steps per reward update (default: pal: PAL_REWARD_STEPS, ML 10, Rank and ML + Rank 50, a cap with early stopping; ral: 5, fixed)"""
     reward_patience: int = 3
-    """pal: stop a reward update after this many steps without a lower held-out loss"""
+    """pal: stop a reward update after this many steps without a lower held-out loss; 0: no held-out fifth, every update takes --reward-steps steps on all time steps"""
     rank_k: float = 10.0
     """k: the expert's regression target; the agent's is 0 (eq. 5)"""
     rank_beta: float = -1.0
@@ -538,7 +538,9 @@ def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_
     with torch.no_grad():
         next_act, next_log_prob = actor.sample(batch["next_observations"])
         next_q = qf_target(batch["next_observations"], next_act).min(0).values - alpha * next_log_prob
-        target_q = batch["rewards"] + args.gamma * (1 - batch["dones"]) * next_q
+        # a terminal transition's target ends at its reward: `where`, not (1 - done) * next_q, since 0 * NaN is NaN and
+        # a diverged model's step ends in a non-finite (or vast) next state
+        target_q = batch["rewards"] + args.gamma * torch.where(batch["dones"].bool(), 0.0, next_q)
     q = qf(batch["observations"], batch["actions"])  # [2, B]
     qf_loss = ((q - target_q) ** 2).mean(1).sum()
     q_optimizer.zero_grad()
@@ -707,7 +709,10 @@ def write_csv(path: str, rows: list) -> None:
     os.replace(path + ".tmp", path)
 
 
-RUN_IDENTITY = ("env", "dataset", "dataset_path", "expert_dataset_path", "num_expert_trajs", "seed", "leader")
+# what a resumed run must share with the original: its data, seed and game, its world model, and the shapes of the
+# model buffer and RAL's rollout history that the checkpoint restores (--iterations may grow, to extend a run)
+RUN_IDENTITY = ("env", "dataset", "dataset_path", "expert_dataset_path", "num_expert_trajs", "seed", "leader", "world_model_path",
+                "rollout_batch_size", "rollout_length", "model_retain_iterations", "reward_horizon")
 
 
 def save_checkpoint(path: str, state: dict) -> None:
@@ -743,6 +748,10 @@ if __name__ == "__main__":
                  "batch_size", "reward_horizon", "reward_every", "reward_steps", "eval_every", "eval_episodes", "save_every"):
         if getattr(args, flag) < 1:
             raise SystemExit(f"error: --{flag.replace('_', '-')} {getattr(args, flag)}: must be at least 1")
+    if args.rank_coef < 0:
+        raise SystemExit(f"error: --rank-coef {args.rank_coef}: must be at least 0 (0: the ML loss alone)")
+    if args.reward_patience < 0:
+        raise SystemExit(f"error: --reward-patience {args.reward_patience}: must be at least 0 (0: no early stopping)")
     for flag in ("real_ratio", "expert_start_ratio"):
         if not 0 <= getattr(args, flag) < 1:
             raise SystemExit(f"error: --{flag.replace('_', '-')} {getattr(args, flag)}: must be in [0, 1)")
@@ -867,7 +876,7 @@ if __name__ == "__main__":
             agent_sa, agent_mask = torch.cat([agent["observations"], agent["actions"]], -1), agent["mask"]
             if args.leader == "pal":  # follower: refit on the newest rollouts until the held-out loss stops falling
                 reward_info = update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask,
-                                            args.reward_steps, args.reward_patience, args)
+                                            args.reward_steps, args.reward_patience or None, args)
             else:  # leader: a few small steps on rollouts drawn from all policies so far, each paired with its expert
                 agent_history.append((agent_sa, agent_mask))
                 history_sa, history_mask = (torch.cat(x) for x in zip(*agent_history))

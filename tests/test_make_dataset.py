@@ -111,6 +111,16 @@ def test_timeouts_come_from_the_time_limit(made):
                    if data["timeouts"][end] and end not in closed), name
 
 
+def test_collect_marks_time_limits_as_timeouts():
+    # the fixture's episodes all fall long before 1000 steps, so the time limit is checked here on a 50-step one
+    import gymnasium as gym
+    env = gym.make("HalfCheetah-v4", max_episode_steps=50)  # never terminates: every episode end is the time limit
+    data = md.collect(env, lambda obs: env.action_space.sample(), 120, seed=0)
+    assert np.flatnonzero(data["timeouts"]).tolist() == [49, 99] and not data["terminals"].any()
+    # after a time limit the env was reset: the next row starts a new episode
+    assert not np.allclose(data["next_observations"][49], data["observations"][50])
+
+
 def test_attrs(made):
     *_, files = made
     first_attrs = files["random"][1]

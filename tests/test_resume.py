@@ -8,8 +8,9 @@ import sys
 
 import pytest
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from conftest import ONE_THREAD, ROOT
+from conftest import ONE_THREAD, ROOT, load_script
 
 FLAGS = ["--env", "hopper", "--policy-steps", "30", "--rollout-batch-size", "64", "--rollout-length", "5", "--eval-every", "1",
          "--eval-episodes", "1", "--num-expert-trajs", "4", "--reward-horizon", "20", "--no-cuda",
@@ -111,6 +112,31 @@ def test_non_finite_loss_stops_with_the_last_good_checkpoint_kept(data_flags, tm
     assert not os.path.exists(os.path.join(run_dir, "checkpoint.pt.tmp"))
 
 
+def test_a_diverged_model_state_ends_its_branch_and_stays_out_of_sac(data_flags, tmp_path, hopper_file):
+    """An elite whose mean overflows sends its share of each step's rows to non-finite (or vast) states: those steps
+    end their branches, and their SAC targets end at their rewards without reading those states, so the run goes on.
+    The same run checks that --reward-patience 0 takes every reward update's full --reward-steps."""
+    flags = list(data_flags)
+    checkpoint = torch.load(flags[flags.index("--world-model-path") + 1], weights_only=True)
+    state = checkpoint["state_dict"]
+    last = f"layers.{sum(k.endswith('.weight') for k in state) - 1}.weight"
+    state[last][int(state["elites"][0]), :, :11] = 1e38  # finite weights whose mean output overflows
+    flags[flags.index("--world-model-path") + 1] = str(tmp_path / "diverged.pt")
+    torch.save(checkpoint, tmp_path / "diverged.pt")
+    ml = load_script("rankirl_ml")
+    model = ml.load_world_model(str(tmp_path / "diverged.pt"), "hopper", 11, 3, torch.device("cpu"), hopper_file)
+    obs = torch.as_tensor(ml.load_dataset(hopper_file, "Hopper-v4")["observations"][:500])
+    next_obs, uncertainty = ml.model_step(model, obs, torch.zeros(500, 3), "max-std")
+    assert 0 < (~torch.isfinite(next_obs).all(-1)).sum() < 500 and torch.isfinite(uncertainty).all()
+    out = run("rankirl_ml.py", *flags, "--iterations", "2", "--reward-patience", "0", "--reward-steps", "7", "--output-dir", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-2000:]
+    run_dir = only_run_dir(tmp_path)
+    assert [row["iteration"] for row in rows_without_timing(run_dir)] == ["1", "2"]
+    events = EventAccumulator(run_dir)
+    events.Reload()
+    assert [s.value for s in events.Scalars("reward/steps")] == [7, 7]
+
+
 def test_resume_refuses_another_run(data_flags, tmp_path):
     out = run("rankirl_ml.py", *data_flags, "--iterations", "1", "--output-dir", str(tmp_path))
     assert out.returncode == 0, out.stderr[-2000:]
@@ -118,7 +144,11 @@ def test_resume_refuses_another_run(data_flags, tmp_path):
     for script, extra, needle in [("rankirl_rank.py", [], "run of rankirl_ml.py, not rankirl_rank.py"),
                                   ("rankirl_ml.py", ["--dataset", "medium"], "--dataset medium-replay, not medium"),
                                   ("rankirl_ml.py", ["--seed", "7"], "--seed 1, not 7"),
-                                  ("rankirl_ml.py", ["--leader", "ral"], "--leader pal, not ral")]:
+                                  ("rankirl_ml.py", ["--leader", "ral"], "--leader pal, not ral"),
+                                  ("rankirl_ml.py", ["--num-expert-trajs", "3"], "--num-expert-trajs 4, not 3"),
+                                  # a smaller model buffer would not hold the restored one, a larger one would sample unwritten rows
+                                  ("rankirl_ml.py", ["--rollout-batch-size", "32"], "--rollout-batch-size 64, not 32"),
+                                  ("rankirl_ml.py", ["--model-retain-iterations", "3"], "--model-retain-iterations 2, not 3")]:
         out = run(script, *data_flags, *extra, "--iterations", "2", "--output-dir", str(tmp_path), "--resume", run_dir)
         assert out.returncode != 0 and "Traceback" not in out.stderr
         assert needle in out.stderr.strip().splitlines()[-1]

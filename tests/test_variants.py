@@ -232,6 +232,52 @@ def test_sac_update_lowers_critic_loss_on_a_fixed_batch(variant):
     assert not torch.equal(qf_target.layers[0].weight, qf.layers[0].weight)
 
 
+def test_sac_critic_fits_the_soft_bellman_target_of_the_smaller_twin(variant):
+    """With frozen target critics that output 1 and 5, a negligible temperature and gamma 0.5, the critics converge to
+    r + gamma (1 - done) min(1, 5): the smaller twin's target, cut at terminal transitions."""
+    torch.manual_seed(0)
+    actor, qf, qf_target = variant.Actor(11, 3), variant.TwinQ(11, 3), variant.TwinQ(11, 3)
+    with torch.no_grad():
+        qf_target.layers[-1].weight.zero_()
+        qf_target.layers[-1].bias.copy_(torch.tensor([1.0, 5.0]).view(2, 1, 1))
+    log_alpha = torch.full((1,), -30.0, requires_grad=True)
+    optimizers = [torch.optim.Adam(actor.parameters(), lr=3e-4), torch.optim.Adam(qf.parameters(), lr=3e-3),
+                  torch.optim.Adam([log_alpha], lr=0.0)]
+    batch = dict(observations=torch.randn(32, 11), actions=torch.rand(32, 3) * 2 - 1, next_observations=torch.randn(32, 11),
+                 rewards=torch.randn(32), dones=(torch.arange(32) % 2).float())
+    args = variant.Args(gamma=0.5, tau=0.0)
+    for _ in range(400):
+        variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, -3.0)
+    target = batch["rewards"] + 0.5 * (1 - batch["dones"]) * 1.0
+    torch.testing.assert_close(qf(batch["observations"], batch["actions"]), target.expand(2, -1), rtol=0, atol=0.05)
+
+
+def test_sac_actor_climbs_the_critic_and_the_temperature_tracks_the_entropy_target(variant):
+    torch.manual_seed(0)
+    actor, qf, qf_target = variant.Actor(11, 3), variant.TwinQ(11, 3), variant.TwinQ(11, 3)
+    batch = dict(observations=torch.randn(256, 11), actions=torch.rand(256, 3) * 2 - 1, next_observations=torch.randn(256, 11),
+                 rewards=torch.randn(256), dones=torch.zeros(256))
+    args = variant.Args()
+    for target_entropy, direction in ((10.0, 1), (-100.0, -1)):  # above any tanh-Gaussian's entropy in 3 dims, and far below
+        log_alpha = torch.zeros(1, requires_grad=True)
+        optimizers = [torch.optim.Adam(actor.parameters(), lr=1e-3), torch.optim.Adam(qf.parameters(), lr=0.0),  # a frozen critic
+                      torch.optim.Adam([log_alpha], lr=1e-2)]
+        for _ in range(30):
+            variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, target_entropy)
+        assert direction * log_alpha.item() > 0.2, (target_entropy, log_alpha.item())  # alpha rises when the entropy is below target
+    # against the frozen critic at a small temperature, the actor climbs it: min Q at its deterministic action rises
+    with torch.no_grad():
+        qf.layers[-1].weight.mul_(100)  # a landscape with relief: an untrained critic's values span only about 0.1
+    log_alpha = torch.full((1,), -10.0, requires_grad=True)
+    optimizers = [torch.optim.Adam(actor.parameters(), lr=1e-3), torch.optim.Adam(qf.parameters(), lr=0.0),
+                  torch.optim.Adam([log_alpha], lr=0.0)]
+    q_of_actor = lambda: qf(batch["observations"], actor.act(batch["observations"])).min(0).values.mean().item()
+    before = q_of_actor()
+    losses = [variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, -3.0)["actor_loss"].item()
+              for _ in range(100)]
+    assert q_of_actor() > before + 1.0 and np.mean(losses[-10:]) < losses[0], (before, q_of_actor(), losses[0], losses[-10:])
+
+
 def test_twin_critics_are_independent(variant):
     qf = variant.TwinQ(11, 3)
     obs, act = torch.randn(5, 11), torch.randn(5, 3)
@@ -453,9 +499,15 @@ def test_bad_input_gives_clean_errors(tmp_path, hopper_file, hopper_expert_file,
     _clean_error(run_script("rankirl_ml", *base, "--rollout-length", "0"), "--rollout-length 0", "at least 1")
     _clean_error(run_script("rankirl_ml", *base, "--real-ratio", "1.5"), "--real-ratio 1.5")
     _clean_error(run_script("rankirl_ml", *base, "--expert-start-ratio", "-0.1"), "--expert-start-ratio -0.1", "[0, 1)")
-    if not torch.cuda.is_available():
-        _clean_error(run_script("rankirl_ml", *base, "--cuda-graph-updates", "5"), "--cuda-graph-updates 5", "needs a CUDA device")
-    _clean_error(run_script("rankirl_rank", *base, "--rank-levels", "1"), "--rank-levels 1", "at least 2")
+    for flag in ("--eval-every", "--save-every", "--reward-every"):  # counts a modulo divides by: a 0 must not reach the loop
+        _clean_error(run_script("rankirl_rank", *base, flag, "0"), f"{flag} 0", "at least 1")
+    _clean_error(run_script("rankirl_ml_rank", *base, "--reward-patience", "-1"), "--reward-patience -1", "at least 0")
+    _clean_error(run_script("rankirl_ml", *base, "--reward-l2", "-0.5"), "--reward-l2 -0.5", "at least 0")  # no minimum: unbounded
+    _clean_error(run_script("rankirl_ml_rank", *base, "--rank-coef", "-1"), "--rank-coef -1.0", "at least 0")
+    _clean_error(run_script("rankirl_ml", *base, "--cuda-graph-updates", "5"), "--cuda-graph-updates 5", "needs a CUDA device")  # SMOKE: --no-cuda
+    _clean_error(run_script("rankirl_rank", *base, "--cuda-graph-updates", "-1"), "--cuda-graph-updates -1")
+    for script in ("rankirl_rank", "rankirl_ml_rank"):
+        _clean_error(run_script(script, *base, "--rank-levels", "1"), "--rank-levels 1", "at least 2")
     base[base.index("--num-expert-trajs") + 1] = "3"
     _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path", other),
                  "walker.pt", "walker2d", "not hopper")
