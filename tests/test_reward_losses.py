@@ -90,8 +90,25 @@ def test_pal_update_stops_early_on_the_held_out_loss():
     args = rank.Args()
     net = rank.RewardNet(14, 0)
     optimizer = torch.optim.Adam(net.parameters(), lr=3e-2)  # large steps: the held-out loss soon stops falling
-    info = rank.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 2000, 3, args)
+    calls, reward_loss = [], rank.reward_loss  # each loss evaluation: the agent mask it saw, training or not, mode, loss
+
+    def recording_loss(reward_net, agent_sa, a_mask, expert_sa, e_mask, loss_args):
+        out = reward_loss(reward_net, agent_sa, a_mask, expert_sa, e_mask, loss_args)
+        calls.append((a_mask.clone(), torch.is_grad_enabled(), reward_net.training, out[0].item()))
+        return out
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(rank, "reward_loss", recording_loss)
+        info = rank.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 2000, 3, args)
     assert 3 < info["steps"] < 2000
+    train, held_out = [c for c in calls if c[1]], [c for c in calls if not c[1]]
+    assert len(train) == len(held_out) == info["steps"]
+    # it stops exactly `patience` steps after the best held-out loss, measured in eval mode on steps it never fits
+    losses = [c[3] for c in held_out]
+    assert info["steps"] == int(np.argmin(losses)) + 1 + 3
+    assert all(c[2] for c in train) and not any(c[2] for c in held_out)
+    assert held_out[0][0].any() and not (train[0][0] & held_out[0][0]).any()
+    assert ((train[0][0] | held_out[0][0]) == agent_mask).all()
 
 
 @pytest.mark.parametrize("module", [ml, rank, ml_rank])

@@ -11,6 +11,7 @@ import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 from conftest import ONE_THREAD, ROOT, load_script
 
@@ -65,6 +66,12 @@ def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
         assert np.isfinite(summary[key]), key
     for v in summary["variants"].values():
         assert np.isfinite(v["final_return"]) and np.isfinite(v["final_score"])
+        with open(os.path.join(v["run_dir"], "progress.csv")) as f:
+            returns = [float(r["eval_return"]) for r in csv.DictReader(f)]
+        assert len(returns) == 2 and v["final_return"] == pytest.approx(np.mean(returns[-3:]))  # the last three, here two
+        # the score is against the collected random and expert policies, as D4RL's is against its own
+        random_return, expert_return = summary["random_return"], summary["expert_return"]
+        assert v["final_score"] == pytest.approx(100 * (v["final_return"] - random_return) / (expert_return - random_return))
     assert summary["minutes"] == sum(summary["stage_minutes"].values()) > 0
     assert (tmp_path / "learning_curves.png").stat().st_size > 0
 

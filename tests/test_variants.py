@@ -117,6 +117,20 @@ def test_termination_functions_agree_with_the_real_env(variant, env_name, env_id
         assert terminated.sum() > 10  # the check saw real terminations
 
 
+def test_termination_functions_end_diverged_states(variant):
+    """Branches the env's rollouts never show: a non-finite state ends a branch in every env, and hopper's
+    `|state| < 100` bound ends one whose height and angle are healthy."""
+    healthy = {"hopper": [1.25, 0.0], "walker2d": [1.25, 0.0], "halfcheetah": [0.0, 0.0]}
+    for env_name, done_fn in variant.TERMINATION_FNS.items():
+        obs = torch.zeros(3, {"hopper": 11, "walker2d": 17, "halfcheetah": 17}[env_name])
+        obs[:, :2] = torch.tensor(healthy[env_name])
+        obs[1, 5], obs[2, 3] = float("nan"), float("inf")
+        assert done_fn(obs).tolist() == [False, True, True], env_name
+    obs = torch.zeros(2, 11)
+    obs[:, 0], obs[1, 5] = 1.25, 150.0
+    assert variant.hopper_done(obs).tolist() == [False, True]
+
+
 def test_bf16_rollouts_keep_the_penalty_within_one_percent(variant, world_model_file, hopper_file):
     """--bf16-rollouts changes only the precision of the model's matmuls: on real states through a trained model, each
     penalty's mean and spread stay within 1% of fp32 and the next states within a small fraction of their scale."""
@@ -412,16 +426,17 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
 
 def test_reward_every_expert_starts_and_ral_pairing(tmp_path, hopper_file, hopper_expert_file, world_model_file):
     """RAL, reward steps every 2nd iteration, half the branches from expert states, h = 1 (so each buffer row is a
-    start state). The main loop is the same line for line in all three scripts (test_scripts.py), so one runs it."""
+    start state), evaluations every 2nd iteration and at the last. The main loop is the same line for line in all three scripts (test_scripts.py), so one runs it."""
     v = load_script("rankirl_rank")
     n_trajs, batch = 5, 128
     flags = ["--iterations", "3", "--policy-steps", "5", "--rollout-batch-size", str(batch), "--rollout-length", "1",
-             "--eval-every", "3", "--eval-episodes", "1", "--num-expert-trajs", str(n_trajs), "--no-cuda"]
+             "--eval-every", "2", "--eval-episodes", "1", "--num-expert-trajs", str(n_trajs), "--no-cuda"]
     out = run_script("rankirl_rank", "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
                      "--world-model-path", world_model_file, "--output-dir", str(tmp_path), "--leader", "ral", "--reward-every", "2",
                      "--expert-start-ratio", "0.5", *flags)
     assert out.returncode == 0, out.stderr[-3000:]
-    run_dir, _ = read_progress(tmp_path)
+    run_dir, rows = read_progress(tmp_path)
+    assert [int(r["iteration"]) for r in rows] == [2, 3]  # every --eval-every 2, and the last iteration whatever it is
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     # reward steps on iterations 1 and 3 only: two rollouts in RAL's history; iteration 2 logs iteration 1's reward figures
     history = checkpoint["agent_history"]

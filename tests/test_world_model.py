@@ -224,6 +224,13 @@ def test_each_member_keeps_its_best_holdout_weights(fitted, hopper_file):
     assert result["epochs"] > 1
 
 
+def test_training_stops_after_patience_epochs_without_a_gain(hopper_file):
+    data = wm.load_dataset(hopper_file, "Hopper-v4")
+    data = {k: v[:600] for k, v in data.items()}
+    result = wm.fit_world_model(wm.GaussianEnsemble(11, 3, hidden_dim=16), data, fit_args(max_epochs=50, patience=2, learning_rate=0.0), "cpu")
+    assert result["epochs"] == 2  # no step moves the weights: no member ever gains 1%, so it stops at the patience
+
+
 def test_save_load_predict_round_trip(tmp_path, fitted):
     model, result = fitted
     path = str(tmp_path / "wm" / "hopper.pt")
