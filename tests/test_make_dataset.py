@@ -236,7 +236,7 @@ def test_write_is_atomic(tmp_path):
     with h5py.File(path, "r") as f:
         assert f.attrs["dataset"] == "random"
     # a failing write keeps the old file intact and leaves no temporary behind
-    with pytest.raises(Exception):
+    with pytest.raises(TypeError, match="no native HDF5 equivalent"):
         md.write_hdf5(path, {"rewards": np.ones(5, np.float32)}, {"bad": object()})
     assert os.listdir(tmp_path) == ["x.hdf5"]
     with h5py.File(path, "r") as f:

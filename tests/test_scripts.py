@@ -119,6 +119,13 @@ def test_benchmark_speed_writes_its_figures(tmp_path):
     # efficiencies are over the faster library's fp32 ceiling
     assert figures["sac_efficiency"] == figures["sac_gflops"] / max(figures["matmul_gflops"], figures["onednn_matmul_gflops"])
     assert figures["iteration_seconds"] == sum(figures[k] for k in ("reward_s", "rollout_s", "sac_s", "eval_s"))
+    # an update's FLOPs, counted here by hand for hopper (obs 11, act 3) at batch 256: forward F, backward 2F, and 1F
+    # for the critics' input gradients in the actor's step; actor 11-256-256-256-6, each critic 14-256-256-256-1
+    f_actor, f_critic = 2 * 256 * (11 * 256 + 2 * 256 * 256 + 256 * 6), 2 * 2 * 256 * (14 * 256 + 2 * 256 * 256 + 256)
+    assert figures["sac_gflops"] * 1e9 / figures["sac_updates_per_s"] == pytest.approx(4 * f_actor + 6 * f_critic)
+    # rollouts: per transition, the 5 elites' 14-200-200-200-200-22 forward and the actor's
+    per_step = 5 * 2 * (14 * 200 + 3 * 200 * 200 + 200 * 22) + 2 * (11 * 256 + 2 * 256 * 256 + 256 * 6)
+    assert figures["rollout_gflops"] * 1e9 / figures["rollout_transitions_per_s"] == pytest.approx(per_step)
     assert "sac_efficiency" in result.stdout and figures["cpu"]
 
 
@@ -136,8 +143,9 @@ def test_flag_docstrings_are_single_lines():
     for path in SCRIPTS_WITH_ARGS:
         tree = ast.parse(open(os.path.join(ROOT, path)).read())
         args = _args_class(tree)
-        for field, doc in zip(args.body, args.body[1:]):
-            if isinstance(field, ast.AnnAssign) and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant):
+        for field, doc in zip(args.body, args.body[1:] + [None]):
+            if isinstance(field, ast.AnnAssign):  # every flag has its --help line
+                assert isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant), (path, field.target.id)
                 assert doc.value.value.strip(), (path, field.target.id)
                 if "\n" in doc.value.value:
                     broken.append(f"{path}: --{field.target.id.replace('_', '-')}")

@@ -489,8 +489,18 @@ def test_trains_the_world_model_when_missing(tmp_path, hopper_file, hopper_exper
                      "--world-model-max-epochs", "1", "--output-dir", str(tmp_path), *SMOKE)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "training one with world_model.py" in out.stdout
-    assert os.path.isfile(tmp_path / "world_models" / "hopper-medium-replay.pt")
+    saved = torch.load(tmp_path / "world_models" / "hopper-medium-replay.pt", weights_only=True)
+    assert saved["epochs"] == 1 and saved["env"] == "hopper"  # --world-model-max-epochs reached world_model.py
     assert len(read_progress(tmp_path)[1]) == 2
+
+
+def test_a_world_model_of_other_data_loads_with_a_warning(variant, tmp_path, hopper_file, world_model_file, capsys):
+    other = tmp_path / "other.hdf5"
+    other.write_bytes(open(hopper_file, "rb").read())
+    variant.load_world_model(world_model_file, "hopper", 11, 3, torch.device("cpu"), hopper_file)
+    assert "warning" not in capsys.readouterr().out
+    variant.load_world_model(world_model_file, "hopper", 11, 3, torch.device("cpu"), str(other))
+    assert f"was trained on {os.path.abspath(hopper_file)}, not on this run's {other}" in capsys.readouterr().out
 
 
 def _clean_error(out, *needles):
