@@ -91,6 +91,39 @@ def test_bad_files_give_one_line_errors(tmp_path, hopper_file):
     _one_line_error(e, hopper_file, "17")
 
 
+def _d4rl_table(path, n=5, obs=None, actions=None, terminals=None):
+    with h5py.File(path, "w") as f:
+        f["observations"] = np.zeros((n, 11), np.float32) if obs is None else obs
+        f["next_observations"] = np.zeros((n, 11), np.float32)
+        f["actions"] = np.zeros((n, 3), np.float32) if actions is None else actions
+        f["terminals"] = np.zeros(n, bool) if terminals is None else terminals
+        f["timeouts"] = np.zeros(n, bool)
+    return str(path)
+
+
+def test_malformed_tables_give_one_line_errors(tmp_path):
+    nan_obs = np.zeros((5, 11), np.float32)
+    nan_obs[2, 4] = np.nan
+    cases = [(dict(actions=np.zeros((5, 6), np.float32)), "actions have shape (5, 6)", "(5, 3)"),
+             (dict(terminals=np.zeros(4, bool)), "terminals/timeouts do not have 5 rows"),
+             (dict(obs=nan_obs), "NaN or inf")]
+    for i, (columns, *needles) in enumerate(cases):
+        with pytest.raises(SystemExit) as e:
+            wm.load_dataset(_d4rl_table(tmp_path / f"bad{i}.hdf5", **columns), "Hopper-v4")
+        _one_line_error(e, f"bad{i}.hdf5", *needles)
+    with h5py.File(tmp_path / "neither.hdf5", "w") as f:
+        f["something"] = np.zeros(3)
+    with pytest.raises(SystemExit) as e:
+        wm.load_dataset(str(tmp_path / "neither.hdf5"), "Hopper-v4")
+    _one_line_error(e, "neither.hdf5", "neither D4RL", "Minari")
+    with h5py.File(tmp_path / "minari.hdf5", "w") as f:
+        f["episode_0/observations"] = np.zeros((3, 11), np.float32)
+        f["episode_0/actions"] = np.zeros((2, 3), np.float32)
+    with pytest.raises(SystemExit) as e:
+        wm.load_dataset(str(tmp_path / "minari.hdf5"), "Hopper-v4")
+    _one_line_error(e, "minari.hdf5", "Minari episode without terminations, truncations")
+
+
 def test_download_to_temporary_name_then_rename(tmp_path, hopper_file, monkeypatch):
     source = tmp_path / "mirror"
     source.mkdir()
