@@ -12,6 +12,7 @@ import textwrap
 
 import numpy as np
 import pytest
+import torch
 
 from conftest import ONE_THREAD, ROOT, load_script
 
@@ -101,6 +102,28 @@ def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
     assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-3000:])
     assert json.loads((tmp_path / "summary.json").read_text())["variants"] == again["variants"]
     assert (tmp_path / "learning_curves.png").stat().st_size > 0 and "from 3 runs" in result.stdout
+
+
+def test_learning_check_fails_loudly_when_a_variant_fails(tmp_path):
+    # data and world model "made outside the script" (empty files it never opens: the variants stop at their flags)
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "hopper_expert-v2.hdf5").touch()
+    (tmp_path / "runs" / "world_models").mkdir(parents=True)
+    (tmp_path / "runs" / "world_models" / "hopper-medium-replay.pt").touch()
+    env = {**ONE_THREAD, "PYTHON": sys.executable, "ENV": "hopper", "ENV_ID": "Hopper-v4", "VARIANT_FLAGS": "--rollout-length 0"}
+    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                            timeout=300, env=env)
+    assert result.returncode == 1 and "error: a variant failed" in result.stderr, (result.stdout[-2000:], result.stderr[-2000:])
+    assert "--rollout-length 0: must be at least 1" in (tmp_path / "rank.log").read_text()
+    assert not (tmp_path / "summary.json").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error of a machine without CUDA")
+def test_benchmark_speed_on_cuda_without_a_gpu_says_so():
+    result = subprocess.run([sys.executable, "scripts/benchmark_speed.py", "--device", "cuda"], cwd=ROOT, capture_output=True,
+                            text=True, timeout=300, env=ONE_THREAD)
+    assert result.returncode != 0 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines()[-1] == "error: --device cuda: no CUDA device here"
 
 
 def test_benchmark_speed_writes_its_figures(tmp_path):
