@@ -28,6 +28,16 @@ def fake_run(root, env, dataset, variant, seed, scores):
     return str(run_dir)
 
 
+def test_mean_std_averages_runs_over_their_common_iterations():
+    plot = load_script("scripts/plot_results")
+    # a run evaluated every 5 iterations, and one every 10 that went on longer
+    iterations, mean, std = plot.mean_std([(np.array([5, 10, 15, 20]), np.array([1.0, 2.0, 3.0, 4.0])),
+                                           (np.array([10, 20, 30]), np.array([4.0, 6.0, 9.0]))])
+    assert iterations.tolist() == [10, 20]
+    np.testing.assert_allclose(mean, [3.0, 5.0])
+    np.testing.assert_allclose(std, [1.0, 1.0])
+
+
 def test_plot_results_draws_a_png(tmp_path):
     runs = [fake_run(tmp_path, "hopper", dataset, variant, seed, np.linspace(0, 50 + seed, 6))
             for dataset in ("medium-replay", "medium-expert") for variant in ("rankirl_ml", "rankirl_rank") for seed in (1, 2)]
