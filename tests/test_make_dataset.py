@@ -190,6 +190,14 @@ def test_bad_flags_give_a_one_line_error(flags, fragment, tmp_path):
     assert not (tmp_path / "out").exists() or not os.listdir(tmp_path / "out")
 
 
+def test_every_count_flag_must_be_positive():
+    for flag in ["total_steps", "snapshot_every", "snapshot_eval_episodes", "random_size", "medium_size", "expert_size",
+                 "batch_size", "threads"]:
+        with pytest.raises(SystemExit, match=f"^error: --{flag.replace('_', '-')} must be > 0, got 0$"):
+            md.check_args(md.Args(**{flag: 0}))
+    md.check_args(md.Args())  # the defaults pass
+
+
 def test_help_lists_flags():
     proc = run_script("--help")
     assert proc.returncode == 0
