@@ -121,6 +121,36 @@ def test_pal_update_without_a_held_out_pair_fits_on_all_steps(module, monkeypatc
     assert info["steps"] == 20 and torch.isfinite(info["reward_loss"])  # not stopped by a NaN held-out loss
 
 
+@pytest.mark.parametrize("module", [ml, rank, ml_rank])
+def test_pal_update_holding_out_no_pair_fits_on_all_steps(module, monkeypatch):
+    # the expert's demos are 2 steps here: the draw holds out only later steps, where the agent has no expert pair
+    agent, agent_mask, expert, expert_mask = fixed_trajectories()
+    agent_mask[:] = True
+    expert_mask[:, 2:] = False
+    monkeypatch.setattr(torch, "rand", lambda shape, **k: (torch.arange(shape[-1]) < 2).float().expand(shape).clone())
+    net = module.RewardNet(14, 0)
+    info = module.update_reward(net, torch.optim.Adam(net.parameters()), agent, agent_mask, expert, expert_mask, 20, 3, module.Args())
+    assert info["steps"] == 20 and torch.isfinite(info["reward_loss"])  # an expert-free held-out set would be NaN
+
+
+@pytest.mark.parametrize("module", [rank, ml_rank])
+def test_ranking_loss_written_out_on_padded_demonstrations(module):
+    agent, agent_mask, expert, expert_mask = fixed_trajectories()
+    expert_mask[:, 20:] = False  # demos shorter than the horizon: their padding must never be read
+    expert[~expert_mask] = float("nan")
+    args = module.Args()
+    net = lambda sa: sa[:, 0] + 2 * sa[:, 1]  # any function of (s, a) will do
+    loss, r_agent, r_expert = module.ranking_loss(net, agent, agent_mask, expert, expert_mask, args)
+    targets = module.rank_targets(args.rank_levels, args.rank_k, args.rank_beta)
+    pair = agent_mask & expert_mask
+    levels = [((net(agent[agent_mask]) - targets[0]) ** 2).mean()]
+    for i, alpha in enumerate(np.linspace(0, 1, args.rank_levels)[1:-1], start=1):  # alpha: the expert's share
+        levels.append(((net((1 - alpha) * agent[pair] + alpha * expert[pair]) - targets[i]) ** 2).mean())
+    levels.append(((net(expert[expert_mask]) - targets[-1]) ** 2).mean())
+    torch.testing.assert_close(loss, torch.stack(levels).mean())
+    torch.testing.assert_close(r_expert, net(expert[expert_mask]))
+
+
 def test_one_ml_step_raises_expert_reward_relative_to_agent():
     torch.manual_seed(0)
     agent, agent_mask, expert, expert_mask = fixed_trajectories()

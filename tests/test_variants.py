@@ -7,11 +7,12 @@ import subprocess
 import sys
 
 import gymnasium as gym
+import h5py
 import numpy as np
 import pytest
 import torch
 
-from conftest import ONE_THREAD, ROOT, collect_episodes, count_onednn_gemms, load_script
+from conftest import ONE_THREAD, ROOT, collect_episodes, count_onednn_gemms, load_script, write_d4rl
 
 VARIANTS = ["rankirl_ml", "rankirl_rank", "rankirl_ml_rank"]
 SMOKE = ["--iterations", "2", "--policy-steps", "10", "--rollout-batch-size", "128", "--eval-every", "1",
@@ -50,18 +51,23 @@ def test_penalties_on_a_hand_made_ensemble(variant):
     model = FixedEnsemble(torch.zeros(2, 2), 2 * std.log())
     _, u = variant.model_step(model, obs, act, "max-std")
     torch.testing.assert_close(u, torch.full((4,), 5.0))  # max(||(1, 1)||, ||(3, 4)||)
-    # tiny sigmas, means 0 and 2 apart in each dim: the spread across members is the variance, 1 per dim
-    model = FixedEnsemble(torch.tensor([[0.0, 0.0], [2.0, 2.0]]), torch.full((2, 2), -40.0))
+    # tiny sigmas, means 0 and 4 apart in each dim: the spread across members is the variance, 4 per dim, its root 2
+    model = FixedEnsemble(torch.tensor([[0.0, 0.0], [4.0, 4.0]]), torch.full((2, 2), -40.0))
     next_obs, u = variant.model_step(model, obs, act, "ensemble-var")
-    torch.testing.assert_close(u, torch.ones(4))
-    torch.testing.assert_close(variant.model_step(model, obs, act, "ensemble-std")[1], torch.ones(4))
+    torch.testing.assert_close(u, torch.full((4,), 4.0))
+    torch.testing.assert_close(variant.model_step(model, obs, act, "ensemble-std")[1], torch.full((4,), 2.0))
     # each next state is one member's sample
-    assert ((next_obs.abs() < 1e-6).all(-1) | ((next_obs - 2).abs() < 1e-6).all(-1)).all()
+    assert ((next_obs.abs() < 1e-6).all(-1) | ((next_obs - 4).abs() < 1e-6).all(-1)).all()
     # aleatoric part: sigma^2 = 4 in every member and no spread -> var 4, std 2
     model = FixedEnsemble(torch.zeros(3, 2), torch.full((3, 2), np.log(4.0)))
     torch.manual_seed(0)
     u = variant.model_step(model, torch.zeros(20000, 2), torch.zeros(20000, 1), "ensemble-var")[1]
     assert abs(u.mean().item() - (4 + 4 * 2 / 3)) < 0.1  # plus the members' sample spread: E[var of 3 draws] = 2/3 sigma^2
+    # the aleatoric part is the members' mean sigma^2: 1 and 9 average 5, plus the two draws' spread, E = (1 + 9) / 4
+    model = FixedEnsemble(torch.zeros(2, 2), torch.tensor([[0.0, 0.0], [np.log(9.0)] * 2]))
+    torch.manual_seed(0)
+    u = variant.model_step(model, torch.zeros(20000, 2), torch.zeros(20000, 1), "ensemble-var")[1]
+    assert abs(u.mean().item() - 7.5) < 0.15
 
 
 def test_next_states_come_from_the_elites_and_u_from_every_member_held(variant):
@@ -246,6 +252,26 @@ def test_sac_update_lowers_critic_loss_on_a_fixed_batch(variant):
     assert not torch.equal(qf_target.layers[0].weight, qf.layers[0].weight)
 
 
+def test_actor_samples_a_tanh_gaussian_with_its_log_density(variant):
+    torch.manual_seed(0)
+    actor, obs = variant.Actor(11, 3), torch.randn(500, 11)
+    mean, log_std = actor(obs)
+    torch.manual_seed(1)
+    action, log_prob = actor.sample(obs)
+    torch.manual_seed(1)
+    u = mean + log_std.exp() * torch.randn_like(mean)  # the same draw
+    torch.testing.assert_close(action, torch.tanh(u))
+    # log pi(a|s) = log N(u; mean, std) - sum log(1 - tanh(u)^2), the change of variables a = tanh(u)
+    expected = torch.distributions.Normal(mean, log_std.exp()).log_prob(u).sum(-1) - torch.log(1 - torch.tanh(u) ** 2).sum(-1)
+    torch.testing.assert_close(log_prob, expected, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(actor.act(obs), torch.tanh(mean))  # evaluation: the mean action
+    with torch.no_grad():  # log std is clamped to [-20, 2], as in the reference code
+        actor.log_std.bias.fill_(10.0)
+        assert actor(obs)[1].max().item() == 2.0
+        actor.log_std.bias.fill_(-50.0)
+        assert actor(obs)[1].min().item() == -20.0
+
+
 def test_sac_critic_fits_the_soft_bellman_target_of_the_smaller_twin(variant):
     """With frozen target critics that output 1 and 5, a negligible temperature and gamma 0.5, the critics converge to
     r + gamma (1 - done) min(1, 5): the smaller twin's target, cut at terminal transitions."""
@@ -264,6 +290,27 @@ def test_sac_critic_fits_the_soft_bellman_target_of_the_smaller_twin(variant):
         variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, -3.0)
     target = batch["rewards"] + 0.5 * (1 - batch["dones"]) * 1.0
     torch.testing.assert_close(qf(batch["observations"], batch["actions"]), target.expand(2, -1), rtol=0, atol=0.05)
+
+
+def test_sac_critic_loss_is_the_soft_bellman_error_written_out(variant):
+    """qf_loss = sum over the twins of mean_B (Q_i(s, a) - y)^2, y = r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s')),
+    a' ~ pi(s'), at alpha = e^0.5: the same noise drawn by hand (the first draw of the update)."""
+    torch.manual_seed(0)
+    actor, qf, qf_target = variant.Actor(11, 3), variant.TwinQ(11, 3), variant.TwinQ(11, 3)
+    log_alpha = torch.full((1,), 0.5, requires_grad=True)
+    optimizers = [torch.optim.Adam(m, lr=0.0) for m in (actor.parameters(), qf.parameters(), [log_alpha])]
+    batch = dict(observations=torch.randn(64, 11), actions=torch.rand(64, 3) * 2 - 1, next_observations=torch.randn(64, 11),
+                 rewards=torch.randn(64), dones=(torch.arange(64) % 4 == 0).float())
+    args = variant.Args()
+    with torch.no_grad():
+        torch.manual_seed(1)
+        next_act, next_log_prob = actor.sample(batch["next_observations"])
+        soft_value = qf_target(batch["next_observations"], next_act).min(0).values - np.exp(0.5) * next_log_prob
+        y = batch["rewards"] + args.gamma * (1 - batch["dones"]) * soft_value
+        expected = ((qf(batch["observations"], batch["actions"]) - y) ** 2).mean(1).sum()
+    torch.manual_seed(1)
+    info = variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, -3.0)
+    torch.testing.assert_close(info["qf_loss"], expected)
 
 
 def test_sac_actor_climbs_the_critic_and_the_temperature_tracks_the_entropy_target(variant):
@@ -320,7 +367,21 @@ def test_rollout_respects_terminations_and_horizon(variant):
     for i, n in enumerate(steps):
         assert out["mask"][i, :n].all() and not out["mask"][i, n:].any()
         assert out["dones"][i, n - 1] == (n < 10) and not out["dones"][i, : n - 1].any()
+        assert (out["observations"][i, n:] == out["observations"][i, n - 1]).all()  # frozen at its last state after it ended
     torch.testing.assert_close(out["next_observations"][:, :, 0], out["observations"][:, :, 0] - 0.1)
+
+
+def test_a_terminated_branch_stays_ended(variant):
+    """Even where a later step of the model leaves the terminal set (a stochastic model can), the branch stays over."""
+    calls = []
+
+    def done_on_second_call(next_obs):
+        calls.append(None)
+        return torch.full((len(next_obs),), len(calls) == 2)
+
+    model = FixedEnsemble(torch.zeros(1, 11), torch.full((1, 11), -40.0))
+    out = variant.rollout(variant.Actor(11, 3), model, torch.zeros(4, 11), 5, done_on_second_call, "max-std")
+    assert out["mask"].tolist() == [[True, True, False, False, False]] * 4
 
 
 def test_model_buffer_keeps_the_newest(variant):
@@ -332,17 +393,22 @@ def test_model_buffer_keeps_the_newest(variant):
     assert buffer.size == 5
     assert sorted(buffer.data["observations"][:, 0].tolist()) == [1, 2, 3, 4, 5]
     assert set(buffer.sample(100)["observations"][:, 0].tolist()) <= {1, 2, 3, 4, 5}
+    # while it fills, it samples only the rows written so far
+    filling = variant.ModelBuffer(10, 2, 1, "cpu")
+    filling.add(dict(observations=torch.arange(1, 4).float()[:, None].expand(3, 2), actions=torch.zeros(3, 1),
+                     next_observations=torch.zeros(3, 2), dones=torch.zeros(3, dtype=torch.bool), penalties=torch.zeros(3)))
+    assert set(filling.sample(1000)["observations"][:, 0].tolist()) == {1, 2, 3}
 
 
 def test_sac_batch_labels_model_rows_with_the_penalty_and_real_rows_without(variant):
     n = 40  # dataset row i has observation (1000 + i, 0), terminal at every third; its stored rewards are NaN
     dataset = dict(observations=torch.stack([1000 + torch.arange(n).float(), torch.zeros(n)], 1), actions=torch.zeros(n, 1),
-                   next_observations=torch.zeros(n, 2), terminals=torch.arange(n) % 3 == 0, rewards=torch.full((n,), float("nan")))
+                   next_observations=torch.full((n, 2), 7.0), terminals=torch.arange(n) % 3 == 0, rewards=torch.full((n,), float("nan")))
     buffer = variant.ModelBuffer(30, 2, 1, "cpu")  # model row j: observation (-j, 0), penalty 0.1 j, done at every other
     j = torch.arange(30)
-    buffer.add(dict(observations=torch.stack([-j.float(), torch.zeros(30)], 1), actions=torch.ones(30, 1), next_observations=torch.zeros(30, 2),
-                    dones=j % 2 == 0, penalties=0.1 * j))
-    reward_net = lambda sa: 2.0 + sa[:, 2]  # r(s, a) = 2 + a: 2 on dataset rows, 3 on model rows
+    buffer.add(dict(observations=torch.stack([-j.float(), torch.zeros(30)], 1), actions=torch.ones(30, 1),
+                    next_observations=torch.full((30, 2), 7.0), dones=j % 2 == 0, penalties=0.1 * j))
+    reward_net = lambda sa: 2.0 + sa[:, 2] + sa[:, 1]  # r(s, a) = 2 + a + s[1]: 2 on dataset rows, 3 on model rows (s'[1] = 7)
     torch.manual_seed(0)
     batch = variant.sac_batch(dataset, buffer, reward_net, 64, 8, penalty_coef=5.0)
     marker = batch["observations"][:, 0]
@@ -390,6 +456,19 @@ def test_expert_trajectories_are_the_files_first_episodes(variant, hopper_file, 
         np.testing.assert_array_equal(obs[i, :n], np.array([step[0] for step in episode[:n]], np.float32))
         np.testing.assert_array_equal(act[i, :n], np.array([step[1] for step in episode[:n]], np.float32))
     assert (mask.sum(1) < 30).any()  # some episodes end early: the split at terminals is exercised
+
+
+def test_expert_trajectories_count_a_last_episode_without_an_end_flag(variant, tmp_path, hopper_episodes):
+    episodes = hopper_episodes[:3]
+    path = str(write_d4rl(tmp_path / "expert.hdf5", episodes))
+    with h5py.File(path, "r+") as f:  # the file stops mid-episode: its last step has neither flag
+        f["terminals"][-1], f["timeouts"][-1] = False, False
+    obs, _, mask = variant.load_expert_trajectories(path, "Hopper-v4", 3, 1000)  # all of them, exactly
+    n = len(episodes[2])
+    assert mask[2].sum() == n
+    np.testing.assert_array_equal(obs[2, :n], np.array([step[0] for step in episodes[2]], np.float32))
+    with pytest.raises(SystemExit, match="--num-expert-trajs 4 asked for, but the file has only 3 trajectories"):
+        variant.load_expert_trajectories(path, "Hopper-v4", 4, 1000)
 
 
 def run_script(name, *flags, timeout=300):
