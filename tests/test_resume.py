@@ -110,6 +110,12 @@ def test_non_finite_loss_stops_with_the_last_good_checkpoint_kept(data_flags, tm
     assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["iteration"] == 2
     assert [row["iteration"] for row in rows_without_timing(run_dir)] == ["1", "2"]  # no row for the diverged iteration
     assert not os.path.exists(os.path.join(run_dir, "checkpoint.pt.tmp"))
+    # diverged on a fresh run's first iteration: nothing to fall back on, and no checkpoint is written
+    out = run("rankirl_ml.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path / "fresh"), "--penalty-coef", "nan")
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    last = out.stderr.strip().splitlines()[-1]
+    assert "non-finite" in last and "iteration 1" in last and last.endswith("Last good checkpoint: none yet")
+    assert not os.path.exists(os.path.join(only_run_dir(tmp_path / "fresh"), "checkpoint.pt"))
 
 
 def test_a_diverged_model_state_ends_its_branch_and_stays_out_of_sac(data_flags, tmp_path, hopper_file):
