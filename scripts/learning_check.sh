@@ -55,7 +55,11 @@ echo "== variants: $ITERATIONS iterations each, all three at once"
 pids=()
 for v in rank ml ml_rank; do run_variant $v & pids+=($!); done
 for pid in "${pids[@]}"; do  # a failed variant stops the others (they checkpoint on SIGTERM) and fails the script
-  wait "$pid" || { kill "${pids[@]}" 2>/dev/null; wait; echo "error: a variant failed; see $OUT/*.log" >&2; exit 1; }
+  wait "$pid" && continue
+  kill "${pids[@]}" 2>/dev/null || true  # the others may all have exited: under set -e a failed kill would end the script here
+  wait
+  echo "error: a variant failed; see $OUT/*.log" >&2
+  exit 1
 done
 for v in rank ml ml_rank; do  # a variant stopped by a signal exits 0 but has not finished: no summary from it
   tail -n 1 "$OUT/$v.log" | grep "^final normalized score" \
