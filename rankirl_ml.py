@@ -448,7 +448,8 @@ def rollout(actor, model: GaussianEnsemble, start_obs: torch.Tensor, horizon: in
 
 
 class ModelBuffer:
-    """Ring buffer of model transitions; holds the rollouts of the last `model_retain_iterations` iterations."""
+    """Ring buffer of model transitions, sized for `model_retain_iterations` iterations of full-length rollouts (where
+    branches terminate early, it holds rows of more, older iterations: as MBPO's and MOPO's buffers)."""
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device):
         self.data = dict(
@@ -694,7 +695,7 @@ def save_checkpoint(path: str, state: dict) -> None:
 
 
 def load_checkpoint(path: str, args: Args) -> dict:
-    """The checkpoint of the run being resumed, after checking it is the same run: variant, env, data, seed."""
+    """The checkpoint of the run being resumed, after checking it is the same run: the variant and RUN_IDENTITY."""
     if not os.path.isfile(path):
         raise SystemExit(f"error: --resume: no checkpoint at {path}")
     checkpoint = torch.load(path, map_location="cpu", weights_only=False)  # our own file: it holds RNG states

@@ -48,14 +48,15 @@ run_variant() {  # a variant whose log already ends in its final score is not ru
   local run_dir resume=()
   run_dir=$(ls -d "$OUT/runs/$ENV-medium-replay__rankirl_$1__"* 2>/dev/null | tail -n 1 || true)
   [ -n "$run_dir" ] && [ -f "$run_dir/checkpoint.pt" ] && resume=(--resume "$run_dir")
-  $PYTHON "rankirl_$1.py" --env "$ENV" --dataset medium-replay --data-dir "$OUT/data" --output-dir "$OUT/runs" --seed "$SEED" \
+  # exec: the background job's PID is then python's own, so that a kill below reaches the variant, not a subshell
+  exec $PYTHON "rankirl_$1.py" --env "$ENV" --dataset medium-replay --data-dir "$OUT/data" --output-dir "$OUT/runs" --seed "$SEED" \
     --iterations "$ITERATIONS" --no-cuda $VARIANT_FLAGS "${resume[@]}" >> "$OUT/$1.log" 2>&1
 }
 echo "== variants: $ITERATIONS iterations each, all three at once"
 pids=()
 for v in rank ml ml_rank; do run_variant $v & pids+=($!); done
-for pid in "${pids[@]}"; do  # a failed variant stops the others (they checkpoint on SIGTERM) and fails the script
-  wait "$pid" && continue
+for _ in "${pids[@]}"; do  # as each variant ends; the first to fail stops the others (they checkpoint on SIGTERM)
+  wait -n && continue
   kill "${pids[@]}" 2>/dev/null || true  # the others may all have exited: under set -e a failed kill would end the script here
   wait
   echo "error: a variant failed; see $OUT/*.log" >&2

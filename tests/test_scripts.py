@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 import pytest
@@ -126,6 +127,21 @@ def test_learning_check_fails_loudly_when_a_variant_fails(tmp_path):
     assert result.returncode == 1 and "error: a variant failed" in result.stderr, (result.stdout[-2000:], result.stderr[-2000:])
     assert "--rollout-length 0: must be at least 1" in (tmp_path / "rank.log").read_text()
     assert not (tmp_path / "summary.json").exists()
+
+    # one variant fails while the others run: the script stops them at once (SIGTERM, on which a variant checkpoints)
+    fake_python = tmp_path / "fake_python"
+    fake_python.write_text('#!/bin/bash\n'
+                           'case "$1" in\n'
+                           '  rankirl_ml.py) sleep 2; echo "error: fake failure" >&2; exit 1;;\n'  # once the others run
+                           f'  *) sleep 60 & trap "kill $!; touch {tmp_path}/stopped_$1; exit 0" TERM; wait; exit 0;;\n'
+                           'esac\n')
+    fake_python.chmod(0o755)
+    start = time.time()
+    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                            timeout=300, env={**env, "PYTHON": str(fake_python), "VARIANT_FLAGS": ""})
+    assert result.returncode == 1 and "error: a variant failed" in result.stderr, (result.stdout[-2000:], result.stderr[-2000:])
+    assert time.time() - start < 30  # not after the 60 s the others would take
+    assert (tmp_path / "stopped_rankirl_rank.py").exists() and (tmp_path / "stopped_rankirl_ml_rank.py").exists()
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error of a machine without CUDA")
