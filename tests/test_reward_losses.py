@@ -206,3 +206,26 @@ def test_ml_plus_rank_is_the_sum():
     rank_part = rank.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
     total = ml_rank.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
     assert total.item() == pytest.approx((ml_part + 0.5 * rank_part).item(), rel=1e-6)
+
+
+def test_ml_loss_written_out_on_padded_demonstrations():
+    g = torch.Generator().manual_seed(0)
+    agent, expert = torch.randn(4, 6, 14, generator=g), torch.randn(4, 6, 14, generator=g)
+    agent_mask = torch.rand(4, 6, generator=g) < 0.7
+    expert_mask = torch.ones(4, 6, dtype=torch.bool)
+    expert_mask[:, 4:] = False
+    expert[~expert_mask] = float("nan")  # padding must never be read
+    loss, _, _ = ml.reward_loss(lambda sa: sa[:, 0], agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.1))
+    a, e = agent[agent_mask][:, 0], expert[expert_mask][:, 0]  # eq. 3, plus c (r - m)^2 on both sides, m = 1 / (2c) = 5
+    torch.testing.assert_close(loss, a.mean() - e.mean() + 0.1 * ((a - 5).pow(2).mean() + (e - 5).pow(2).mean()))
+
+
+def test_ml_loss_evaluates_agent_and_expert_in_one_batch_norm_pass():
+    torch.manual_seed(0)
+    net = ml.RewardNet(14, 0).train()
+    agent, expert = torch.randn(3, 5, 14), torch.randn(3, 5, 14) + 2
+    mask = torch.ones(3, 5, dtype=torch.bool)
+    _, agent_mean, expert_mean = ml.reward_loss(net, agent, mask, expert, mask, ml.Args())
+    both = net(torch.cat([agent[mask], expert[mask]]))  # normalized together: separate passes would differ
+    torch.testing.assert_close(agent_mean, both[:15].mean())
+    torch.testing.assert_close(expert_mean, both[15:].mean())

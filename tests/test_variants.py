@@ -435,7 +435,17 @@ def test_evaluation_equals_a_hand_written_rollout(variant):
             total, steps, done = total + r, steps + 1, terminated or truncated
         assert returns[i] == pytest.approx(total, rel=1e-12) and lengths[i] == steps
     assert 0 < lengths.min() and lengths.max() < 1000  # an untrained hopper falls
-    np.testing.assert_allclose(variant.normalized_score("hopper", [-20.272305, 3234.3]), [0.0, 100.0])
+    for env, (random_score, expert_score) in {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0),
+                                               "walker2d": (1.629008, 4592.3)}.items():  # D4RL's reference returns
+        np.testing.assert_allclose(variant.normalized_score(env, [random_score, expert_score]), [0.0, 100.0])
+
+
+def test_evaluation_episodes_end_at_the_time_limit(variant, monkeypatch):
+    make = gym.make
+    monkeypatch.setattr(variant.gym, "make", lambda env_id: make(env_id, max_episode_steps=3))
+    torch.manual_seed(0)
+    _, lengths = variant.evaluate(variant.Actor(11, 3), "Hopper-v4", 2, seed=5)
+    assert (np.asarray(lengths) == 3).all()  # truncated, as the real env's 1000-step limit truncates
 
 
 def test_expert_trajectories(variant, hopper_expert_file):

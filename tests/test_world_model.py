@@ -362,3 +362,93 @@ def test_cli_on_cuda_trains_and_its_model_loads_on_cpu(tmp_path, hopper_file):
     model = load_script("world_model").load_world_model(str(tmp_path / "model--cuda.pt"), "hopper", 11, 3, torch.device("cpu"))
     mean, logvar = model(torch.zeros(4, 11), torch.zeros(4, 3))
     assert mean.device.type == "cpu" and mean.shape == (7, 4, 11) and torch.isfinite(logvar).all()
+
+
+# ---- the fit's parts, written out (each kills a mutant the end-to-end fit test let through) ----
+def test_gaussian_nll_written_out_with_the_log_variance_bounds_term():
+    torch.manual_seed(0)
+    model = wm.GaussianEnsemble(11, 3, num_members=3, hidden_dim=16)
+    with torch.no_grad():
+        model.max_logvar.fill_(0.7)
+        model.min_logvar.fill_(-3.0)
+    obs, act, delta = torch.randn(3, 20, 11), torch.randn(3, 20, 3), torch.randn(3, 20, 11)
+    mean, logvar = model(obs, act)
+    expected = (((mean - delta) ** 2) * torch.exp(-logvar) + logvar).mean((1, 2)).sum() + 0.01 * (0.7 - -3.0) * 11
+    torch.testing.assert_close(wm.gaussian_nll(model, obs, act, delta), expected)
+
+
+def test_inputs_are_standardized_as_x_minus_mean_over_std():
+    torch.manual_seed(0)
+    model = wm.GaussianEnsemble(11, 3, num_members=2, hidden_dim=16)
+    x = torch.randn(5, 14)
+    plain = model(x[:, :11], x[:, 11:])
+    mu, sd = torch.randn(14), torch.rand(14) + 0.5
+    model.input_mean.copy_(mu)
+    model.input_std.copy_(sd)
+    y = x * sd + mu  # standardizes back to x
+    for a, b in zip(plain, model(y[:, :11], y[:, 11:])):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_holdout_mse_is_the_same_in_chunks():
+    torch.manual_seed(0)
+    model = wm.GaussianEnsemble(11, 3, num_members=2, hidden_dim=16)
+    obs, act, delta = torch.randn(50, 11), torch.randn(50, 3), torch.randn(50, 11)
+    torch.testing.assert_close(wm.holdout_mse(model, obs, act, delta, chunk=7), wm.holdout_mse(model, obs, act, delta))
+
+
+def test_a_gain_counts_only_above_one_percent_and_in_any_member(monkeypatch, hopper_file):
+    data = {k: v[:600] for k, v in wm.load_dataset(hopper_file, "Hopper-v4").items()}
+    for gains, epochs in [([0.995] * 3, 2), ([0.97, 1.0, 1.0], 6)]:  # 0.5% everywhere: stop at patience; one member 3%: go on
+        calls = []
+
+        def holdout_mse(model, obs, act, delta, chunk=16384):
+            calls.append(None)
+            return torch.tensor(gains) ** (len(calls) - 1)  # the first call measures the untrained model
+
+        monkeypatch.setattr(wm, "holdout_mse", holdout_mse)
+        result = wm.fit_world_model(wm.GaussianEnsemble(11, 3, num_members=3, num_elites=2, hidden_dim=16), data,
+                                    fit_args(max_epochs=6, patience=2), "cpu")
+        assert result["epochs"] == epochs, gains
+
+
+def test_standardization_comes_from_the_training_split_only(hopper_file):
+    data = wm.load_dataset(hopper_file, "Hopper-v4")
+    torch.manual_seed(0)
+    model = wm.GaussianEnsemble(11, 3, num_members=2, num_elites=2, hidden_dim=16)
+    result = wm.fit_world_model(model, data, fit_args(max_epochs=1), "cpu")
+    torch.manual_seed(0)  # replay the draws: the model's init, then the split
+    wm.GaussianEnsemble(11, 3, num_members=2, num_elites=2, hidden_dim=16)
+    train = torch.randperm(len(data["observations"]))[result["holdout_size"]:]
+    inputs = torch.cat([torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])], -1)[train]
+    torch.testing.assert_close(model.input_mean, inputs.mean(0))
+
+
+def test_members_train_on_their_own_bootstrap_resamples(monkeypatch, hopper_file):
+    data = {k: v[:1000] for k, v in wm.load_dataset(hopper_file, "Hopper-v4").items()}
+    seen, nll = [], wm.gaussian_nll
+    monkeypatch.setattr(wm, "gaussian_nll", lambda model, obs, act, delta: seen.append(obs.detach()) or nll(model, obs, act, delta))
+    wm.fit_world_model(wm.GaussianEnsemble(11, 3, num_members=3, num_elites=2, hidden_dim=16), data,
+                       fit_args(max_epochs=1, batch_size=100), "cpu")
+    rows = torch.cat(seen, 1)  # [E, rows of the epoch, 11]
+    unique = [len(torch.unique(member_rows, dim=0)) for member_rows in rows]
+    assert all(u < 0.8 * rows.shape[1] for u in unique) and len(set(unique)) > 1  # about 1 - 1/e distinct, per member
+
+
+def test_train_nll_is_per_member(hopper_file):
+    data = {k: v[:600] for k, v in wm.load_dataset(hopper_file, "Hopper-v4").items()}
+    torch.manual_seed(0)
+    model = wm.GaussianEnsemble(11, 3, num_members=4, num_elites=2, hidden_dim=16)
+    result = wm.fit_world_model(model, data, fit_args(max_epochs=1, learning_rate=0.0), "cpu")
+    obs, act = torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])
+    summed = wm.gaussian_nll(model, obs, act, torch.as_tensor(data["next_observations"]) - obs).item()  # summed over members
+    assert result["train_nll"][0] == pytest.approx(summed / 4, rel=0.15)
+
+
+def test_a_last_row_without_an_end_flag_is_dropped_without_next_observations(tmp_path, hopper_episodes):
+    episodes = hopper_episodes[:5]
+    path = write_d4rl(tmp_path / "x.hdf5", episodes, with_next_observations=False)
+    with h5py.File(path, "r+") as f:  # the file stops mid-episode: its last step has no known s'
+        f["terminals"][-1], f["timeouts"][-1] = False, False
+    data = wm.load_dataset(str(path), "Hopper-v4")
+    assert len(data["observations"]) == sum(len(e) for e in episodes) - len(episodes)
