@@ -412,16 +412,20 @@ def test_a_gain_counts_only_above_one_percent_and_in_any_member(monkeypatch, hop
         assert result["epochs"] == epochs, gains
 
 
-def test_standardization_comes_from_the_training_split_only(hopper_file):
+def test_standardization_and_the_reported_scale_come_from_their_splits(hopper_file):
     data = wm.load_dataset(hopper_file, "Hopper-v4")
     torch.manual_seed(0)
     model = wm.GaussianEnsemble(11, 3, num_members=2, num_elites=2, hidden_dim=16)
     result = wm.fit_world_model(model, data, fit_args(max_epochs=1), "cpu")
     torch.manual_seed(0)  # replay the draws: the model's init, then the split
     wm.GaussianEnsemble(11, 3, num_members=2, num_elites=2, hidden_dim=16)
-    train = torch.randperm(len(data["observations"]))[result["holdout_size"]:]
+    permutation = torch.randperm(len(data["observations"]))
+    holdout, train = permutation[: result["holdout_size"]], permutation[result["holdout_size"]:]
     inputs = torch.cat([torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])], -1)[train]
     torch.testing.assert_close(model.input_mean, inputs.mean(0))
+    # the scale the MSEs are reported against: the holdout targets' variance, averaged over state dims
+    delta = torch.as_tensor(data["next_observations"]) - torch.as_tensor(data["observations"])
+    assert result["holdout_target_variance"] == pytest.approx(delta[holdout].var(0, unbiased=False).mean().item(), rel=1e-5)
 
 
 def test_members_train_on_their_own_bootstrap_resamples(monkeypatch, hopper_file):
