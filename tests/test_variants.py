@@ -172,16 +172,27 @@ def test_bf16_rollouts_keep_actions_and_penalties_close_to_fp32(variant, world_m
     assert abs(u16.mean() / u32.mean() - 1) < 0.01
 
 
+def sac_networks(variant):
+    return variant.Actor(11, 3), variant.TwinQ(11, 3), variant.TwinQ(11, 3)
+
+
+def random_sac_batch(n, dones=None):
+    """n random hopper-shaped transitions; without `dones`, a random tenth terminal (drawn last)."""
+    batch = dict(observations=torch.randn(n, 11), actions=torch.rand(n, 3) * 2 - 1, next_observations=torch.randn(n, 11),
+                 rewards=torch.randn(n))
+    batch["dones"] = (torch.rand(n) < 0.1).float() if dones is None else dones
+    return batch
+
+
 def _sac_step(variant, onednn, monkeypatch):
     monkeypatch.setattr(variant, "ONEDNN_GEMMS", onednn)
     gemms = count_onednn_gemms(variant, monkeypatch)
     torch.manual_seed(0)
-    actor, qf, qf_target = variant.Actor(11, 3), variant.TwinQ(11, 3), variant.TwinQ(11, 3)
+    actor, qf, qf_target = sac_networks(variant)
     qf_target.load_state_dict(qf.state_dict())
     log_alpha = torch.zeros(1, requires_grad=True)
     optimizers = [torch.optim.Adam(m, lr=3e-4, fused=True) for m in (actor.parameters(), qf.parameters(), [log_alpha])]
-    batch = dict(observations=torch.randn(256, 11), actions=torch.rand(256, 3) * 2 - 1, next_observations=torch.randn(256, 11),
-                 rewards=torch.randn(256), dones=(torch.rand(256) < 0.1).float())
+    batch = random_sac_batch(256)
     losses = [variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, variant.Args(), -3.0) for _ in range(3)]
     grads = [p.grad for p in list(actor.parameters()) + list(qf.parameters())]
     assert (len(gemms) > 0) == onednn
@@ -235,12 +246,11 @@ def test_reward_output_is_clamped(variant):
 
 def test_sac_update_lowers_critic_loss_on_a_fixed_batch(variant):
     torch.manual_seed(0)
-    actor, qf, qf_target = variant.Actor(11, 3), variant.TwinQ(11, 3), variant.TwinQ(11, 3)
+    actor, qf, qf_target = sac_networks(variant)
     qf_target.load_state_dict(qf.state_dict())
     log_alpha = torch.zeros(1, requires_grad=True)
     optimizers = [torch.optim.Adam(m, lr=3e-4) for m in (actor.parameters(), qf.parameters(), [log_alpha])]
-    batch = dict(observations=torch.randn(256, 11), actions=torch.rand(256, 3) * 2 - 1, next_observations=torch.randn(256, 11),
-                 rewards=torch.randn(256), dones=(torch.rand(256) < 0.1).float())
+    batch = random_sac_batch(256)
     args = variant.Args()
     losses = [variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, -3.0)["qf_loss"].item() for _ in range(150)]
     assert np.mean(losses[-10:]) < 0.5 * losses[0], (losses[0], losses[-10:])
@@ -276,15 +286,14 @@ def test_sac_critic_fits_the_soft_bellman_target_of_the_smaller_twin(variant):
     """With frozen target critics that output 1 and 5, a negligible temperature and gamma 0.5, the critics converge to
     r + gamma (1 - done) min(1, 5): the smaller twin's target, cut at terminal transitions."""
     torch.manual_seed(0)
-    actor, qf, qf_target = variant.Actor(11, 3), variant.TwinQ(11, 3), variant.TwinQ(11, 3)
+    actor, qf, qf_target = sac_networks(variant)
     with torch.no_grad():
         qf_target.layers[-1].weight.zero_()
         qf_target.layers[-1].bias.copy_(torch.tensor([1.0, 5.0]).view(2, 1, 1))
     log_alpha = torch.full((1,), -30.0, requires_grad=True)
     optimizers = [torch.optim.Adam(actor.parameters(), lr=3e-4), torch.optim.Adam(qf.parameters(), lr=3e-3),
                   torch.optim.Adam([log_alpha], lr=0.0)]
-    batch = dict(observations=torch.randn(32, 11), actions=torch.rand(32, 3) * 2 - 1, next_observations=torch.randn(32, 11),
-                 rewards=torch.randn(32), dones=(torch.arange(32) % 2).float())
+    batch = random_sac_batch(32, dones=(torch.arange(32) % 2).float())
     args = variant.Args(gamma=0.5, tau=0.0)
     for _ in range(400):
         variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, -3.0)
@@ -296,11 +305,10 @@ def test_sac_critic_loss_is_the_soft_bellman_error_written_out(variant):
     """qf_loss = sum over the twins of mean_B (Q_i(s, a) - y)^2, y = r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s')),
     a' ~ pi(s'), at alpha = e^0.5: the same noise drawn by hand (the first draw of the update)."""
     torch.manual_seed(0)
-    actor, qf, qf_target = variant.Actor(11, 3), variant.TwinQ(11, 3), variant.TwinQ(11, 3)
+    actor, qf, qf_target = sac_networks(variant)
     log_alpha = torch.full((1,), 0.5, requires_grad=True)
     optimizers = [torch.optim.Adam(m, lr=0.0) for m in (actor.parameters(), qf.parameters(), [log_alpha])]
-    batch = dict(observations=torch.randn(64, 11), actions=torch.rand(64, 3) * 2 - 1, next_observations=torch.randn(64, 11),
-                 rewards=torch.randn(64), dones=(torch.arange(64) % 4 == 0).float())
+    batch = random_sac_batch(64, dones=(torch.arange(64) % 4 == 0).float())
     args = variant.Args()
     with torch.no_grad():
         torch.manual_seed(1)
@@ -315,9 +323,8 @@ def test_sac_critic_loss_is_the_soft_bellman_error_written_out(variant):
 
 def test_sac_actor_climbs_the_critic_and_the_temperature_tracks_the_entropy_target(variant):
     torch.manual_seed(0)
-    actor, qf, qf_target = variant.Actor(11, 3), variant.TwinQ(11, 3), variant.TwinQ(11, 3)
-    batch = dict(observations=torch.randn(256, 11), actions=torch.rand(256, 3) * 2 - 1, next_observations=torch.randn(256, 11),
-                 rewards=torch.randn(256), dones=torch.zeros(256))
+    actor, qf, qf_target = sac_networks(variant)
+    batch = random_sac_batch(256, dones=torch.zeros(256))
     args = variant.Args()
     for target_entropy, direction in ((10.0, 1), (-100.0, -1)):  # above any tanh-Gaussian's entropy in 3 dims, and far below
         log_alpha = torch.zeros(1, requires_grad=True)

@@ -14,6 +14,11 @@ from conftest import ONE_THREAD, ROOT, collect_episodes, count_onednn_gemms, loa
 wm = load_script("world_model")
 
 
+def first_rows(path, n):
+    """The first n transitions of a dataset file: enough for a fit's bookkeeping, fast to train on."""
+    return {k: v[:n] for k, v in wm.load_dataset(path, "Hopper-v4").items()}
+
+
 def fit_args(**overrides):
     return wm.Args(**{"max_epochs": 30, "seed": 0, **overrides})
 
@@ -258,8 +263,7 @@ def test_each_member_keeps_its_best_holdout_weights(fitted, hopper_file):
 
 
 def test_training_stops_after_patience_epochs_without_a_gain(hopper_file):
-    data = wm.load_dataset(hopper_file, "Hopper-v4")
-    data = {k: v[:600] for k, v in data.items()}
+    data = first_rows(hopper_file, 600)
     result = wm.fit_world_model(wm.GaussianEnsemble(11, 3, hidden_dim=16), data, fit_args(max_epochs=50, patience=2, learning_rate=0.0), "cpu")
     assert result["epochs"] == 2  # no step moves the weights: no member ever gains 1%, so it stops at the patience
 
@@ -398,7 +402,7 @@ def test_holdout_mse_is_the_same_in_chunks():
 
 
 def test_a_gain_counts_only_above_one_percent_and_in_any_member(monkeypatch, hopper_file):
-    data = {k: v[:600] for k, v in wm.load_dataset(hopper_file, "Hopper-v4").items()}
+    data = first_rows(hopper_file, 600)
     for gains, epochs in [([0.995] * 3, 2), ([0.97, 1.0, 1.0], 6)]:  # 0.5% everywhere: stop at patience; one member 3%: go on
         calls = []
 
@@ -429,7 +433,7 @@ def test_standardization_and_the_reported_scale_come_from_their_splits(hopper_fi
 
 
 def test_members_train_on_their_own_bootstrap_resamples(monkeypatch, hopper_file):
-    data = {k: v[:1000] for k, v in wm.load_dataset(hopper_file, "Hopper-v4").items()}
+    data = first_rows(hopper_file, 1000)
     seen, nll = [], wm.gaussian_nll
     monkeypatch.setattr(wm, "gaussian_nll", lambda model, obs, act, delta: seen.append(obs.detach()) or nll(model, obs, act, delta))
     wm.fit_world_model(wm.GaussianEnsemble(11, 3, num_members=3, num_elites=2, hidden_dim=16), data,
@@ -440,7 +444,7 @@ def test_members_train_on_their_own_bootstrap_resamples(monkeypatch, hopper_file
 
 
 def test_train_nll_is_per_member(hopper_file):
-    data = {k: v[:600] for k, v in wm.load_dataset(hopper_file, "Hopper-v4").items()}
+    data = first_rows(hopper_file, 600)
     torch.manual_seed(0)
     model = wm.GaussianEnsemble(11, 3, num_members=4, num_elites=2, hidden_dim=16)
     result = wm.fit_world_model(model, data, fit_args(max_epochs=1, learning_rate=0.0), "cpu")
