@@ -243,6 +243,19 @@ def sac_update(batch, actor, qf, qf_target, q_opt, actor_opt, log_alpha, alpha_o
     return q_loss.detach(), alpha
 
 
+def pick_snapshots(steps: np.ndarray, returns: np.ndarray, learning_starts: int) -> tuple:
+    """The expert is the best snapshot; medium the earlier one closest to a third of its return, as D4RL stopped
+    training at about a third of the expert's performance. -> (expert index, medium index, warning or None)"""
+    e = int(np.argmax(returns))
+    if e == 0:
+        return e, e, "warning: the first snapshot is the best one, so medium = expert; train longer"
+    m = int(np.argmin(np.abs(returns[:e] - returns[e] / 3)))
+    if steps[m] <= learning_starts:
+        return e, m, (f"warning: the medium snapshot (step {steps[m]}) is from before training began (--learning-starts "
+                      f"{learning_starts}): medium is an untrained policy; train longer")
+    return e, m, None
+
+
 def actor_policy(actor: Actor, device: torch.device, deterministic: bool):
     def policy(obs):
         with torch.no_grad():
@@ -369,14 +382,9 @@ if __name__ == "__main__":
     print(f"trained {args.total_steps} steps in {(time.time() - start_time) / 60:.1f} min", flush=True)
     steps = np.array([s[0] for s in snapshots])
     returns = np.array([s[1] for s in snapshots])
-    e = int(np.argmax(returns))
-    # medium: D4RL stopped training at about a third of the expert's performance
-    m = int(np.argmin(np.abs(returns[:e] - returns[e] / 3))) if e > 0 else e
-    if e == 0:
-        print("warning: the first snapshot is the best one, so medium = expert; train longer", flush=True)
-    elif steps[m] <= args.learning_starts:
-        print(f"warning: the medium snapshot (step {steps[m]}) is from before training began (--learning-starts "
-              f"{args.learning_starts}): medium is an untrained policy; train longer", flush=True)
+    e, m, warning = pick_snapshots(steps, returns, args.learning_starts)
+    if warning:
+        print(warning, flush=True)
 
     def load_actor(i):
         policy_actor = Actor(env).to(device)

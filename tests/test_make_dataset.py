@@ -173,6 +173,22 @@ def test_policy_selection_rule(made):
     np.testing.assert_array_equal(me_data["rewards"][SIZES["medium"]:], files["expert"][0]["rewards"])
 
 
+def test_pick_snapshots_and_its_warnings():
+    steps = np.array([100, 200, 300, 400, 500])
+    # the expert is the best; medium the earlier snapshot nearest a third of it (30), not the nearest after it
+    e, m, warning = md.pick_snapshots(steps, np.array([0.0, 25.0, 50.0, 90.0, 31.0]), learning_starts=100)
+    assert (e, m, warning) == (3, 1, None)
+    # a best first snapshot: medium = expert, said
+    e, m, warning = md.pick_snapshots(steps, np.array([9.0, 5.0, 1.0, 2.0, 3.0]), learning_starts=100)
+    assert (e, m) == (0, 0) and warning.startswith("warning: the first snapshot is the best one")
+    # a medium from before training began (step <= --learning-starts): untrained, said with its step
+    e, m, warning = md.pick_snapshots(steps, np.array([30.0, 20.0, 50.0, 90.0, 31.0]), learning_starts=200)
+    assert (e, m) == (3, 0)
+    assert warning.startswith("warning: the medium snapshot (step 100) is from before training began (--learning-starts 200)")
+    assert "(step 100)" in md.pick_snapshots(steps, np.array([30.0, 20.0, 50.0, 90.0, 31.0]), learning_starts=100)[2]
+    assert md.pick_snapshots(steps, np.array([30.0, 20.0, 50.0, 90.0, 31.0]), learning_starts=99)[2] is None
+
+
 @pytest.mark.parametrize("flags, fragment", [
     (["--random-size", "0"], "--random-size"),
     (["--total-steps", "-5"], "--total-steps"),

@@ -98,6 +98,24 @@ def test_signal_checkpoints_and_resume_continues_exactly(data_flags, unbroken, t
     assert rows_without_timing(run_dir) == unbroken
 
 
+def test_a_second_signal_kills_at_once_and_leaves_no_checkpoint(data_flags, tmp_path):
+    # 600 SAC updates an iteration: seconds, so the second signal lands while the first one's iteration still runs
+    flags = [*data_flags, "--iterations", "3", "--policy-steps", "600", "--output-dir", str(tmp_path), "--save-every", "100"]
+    process = subprocess.Popen([sys.executable, "rankirl_ml.py", *flags], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env=ONE_THREAD)
+    for line in process.stdout:
+        if line.startswith("iter 1/3"):
+            process.send_signal(signal.SIGTERM)
+        if line.startswith("SIGTERM: stopping after this iteration"):
+            process.send_signal(signal.SIGTERM)
+            break
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == -signal.SIGTERM, (process.returncode, stderr[-2000:])
+    assert "iter 2/3" not in stdout and "stopped by" not in stdout  # killed inside iteration 2, before its checkpoint
+    run_dir = only_run_dir(tmp_path)
+    assert os.listdir(run_dir) and not any(name.startswith("checkpoint") for name in os.listdir(run_dir))
+
+
 def test_non_finite_loss_stops_with_the_last_good_checkpoint_kept(data_flags, tmp_path):
     out = run("rankirl_ml.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path))
     assert out.returncode == 0, out.stderr[-2000:]
