@@ -143,9 +143,10 @@ class Args:
     """continue the run in this directory from its checkpoint (give the original run's flags too)"""
 
 
-# (rollout length h, penalty coefficient lambda, penalty U) from Offline ML-IRL's configs (ANCHORS.md section 2).
+# (rollout length h, penalty coefficient lambda, penalty U) from Offline ML-IRL's per-task configs (README).
 # Pairs they do not list borrow a neighbour: expert data is as narrow as medium-expert, random data as broad
 # as medium-replay.
+RAL_REWARD_STEPS = 5  # the leading reward's few, fixed steps per update (PAL's count is the loss's: PAL_REWARD_STEPS)
 TASK_DEFAULTS = {
     ("hopper", "medium"): (43, 37.28, "ensemble-std"),
     ("hopper", "medium-replay"): (43, 5.90, "max-std"),
@@ -339,6 +340,7 @@ class GaussianEnsemble(nn.Module):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden_dim] * num_layers + [2 * obs_dim]
         self.layers = nn.ModuleList(EnsembleLinear(num_members, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        # learned bounds on the log-variance, so that it extrapolates no further than the data allowed
         self.max_logvar = nn.Parameter(torch.full((obs_dim,), 0.5))
         self.min_logvar = nn.Parameter(torch.full((obs_dim,), -10.0))
         self.register_buffer("input_mean", torch.zeros(obs_dim + act_dim))
@@ -353,8 +355,8 @@ class GaussianEnsemble(nn.Module):
         for layer in self.layers[:-1]:
             x = F.silu(layer(x))
         mean, logvar = self.layers[-1](x).chunk(2, dim=-1)
-        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
-        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)  # soft clamp from above
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)  # and from below
         return mean, logvar
 
 
@@ -420,6 +422,8 @@ def model_step(model: GaussianEnsemble, obs: torch.Tensor, act: torch.Tensor, pe
     samples = obs + mean + std * torch.randn_like(mean)
     member = model.elites[torch.randint(len(model.elites), (len(obs),), device=obs.device)]
     next_obs = samples[member, torch.arange(len(obs), device=obs.device)]
+    # U >= 0 enters SAC's reward as r - lambda * U (sac_batch); the paper writes U = -max_i ||Sigma_i||_F, added in
+    # eq. 2b. max-std is MOPO's code: the l2 norm of sigma (for a diagonal Sigma, ||Sigma||_F would be ||sigma^2||_2)
     if penalty == "max-std":  # MOPO: max_i ||sigma_i(s, a)||_2
         uncertainty = std.norm(dim=-1).amax(0)
     else:  # mean over state dims of the ensemble's total variance: aleatoric + across members
@@ -431,7 +435,7 @@ def model_step(model: GaussianEnsemble, obs: torch.Tensor, act: torch.Tensor, pe
 @torch.no_grad()
 def rollout(actor, model: GaussianEnsemble, start_obs: torch.Tensor, horizon: int, done_fn, penalty: str, bf16: bool = False) -> dict:
     """Roll the stochastic policy `horizon` steps in the model from each start state. Returns [N, H, ...] tensors
-    and `mask`, true for steps taken before the branch terminated."""
+    and `mask` [N, H], true up to and including the step whose next state ends the branch."""
     obs = start_obs
     alive = torch.ones(len(obs), dtype=torch.bool, device=obs.device)
     steps = []
@@ -440,11 +444,10 @@ def rollout(actor, model: GaussianEnsemble, start_obs: torch.Tensor, horizon: in
             act, _ = actor.sample(obs)
         next_obs, uncertainty = model_step(model, obs, act, penalty, bf16)
         done = done_fn(next_obs)
-        steps.append((obs, act, next_obs, done, uncertainty, alive))
+        steps.append(dict(observations=obs, actions=act, next_observations=next_obs, dones=done, penalties=uncertainty, mask=alive))
         alive = alive & ~done
         obs = torch.where(alive[:, None], next_obs, obs)  # frozen after termination, so it cannot diverge
-    keys = ("observations", "actions", "next_observations", "dones", "penalties", "mask")
-    return {k: torch.stack(v, dim=1) for k, v in zip(keys, zip(*steps))}
+    return {k: torch.stack([step[k] for step in steps], dim=1) for k in steps[0]}
 
 
 class ModelBuffer:
@@ -457,7 +460,7 @@ class ModelBuffer:
             actions=torch.zeros(capacity, act_dim, device=device),
             next_observations=torch.zeros(capacity, obs_dim, device=device),
             dones=torch.zeros(capacity, device=device),
-            penalties=torch.zeros(capacity, device=device),
+            penalties=torch.zeros(capacity, device=device),  # U(s, a); sac_batch applies lambda
         )
         self.capacity, self.position, self.size = capacity, 0, 0
 
@@ -584,7 +587,7 @@ def capture_cuda_graph(fn):
 
 # ---- the reward (the upper level) ----
 class RewardNet(nn.Module):
-    """r(s, a): 3 layers of 256, a batch-norm layer, ReLU, output clamped to [-10, 10] (the paper's section 4)."""
+    """r(s, a): Linear 256 -> BatchNorm -> ReLU -> Linear 256 -> ReLU -> Linear 1, clamped to [-10, 10] (section 4)."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int = 256):
         super().__init__()
@@ -624,9 +627,11 @@ def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa,
     """`steps` gradient steps on the reward loss. With a `patience` (PAL), a random fifth of the time steps is
     held out and the update stops once its loss, measured as the policy will see the reward (eval mode), has
     not fallen for `patience` steps."""
-    holdout = torch.rand(agent_mask.shape, device=agent_mask.device) < 0.2 if patience is not None else torch.zeros_like(agent_mask)
-    if patience is not None and not (agent_mask & expert_mask & holdout).any():  # rollouts too short to hold a pair out:
-        holdout, patience = torch.zeros_like(agent_mask), None  # fit on all, since an empty held-out loss is NaN
+    holdout = torch.zeros_like(agent_mask)  # [N, H]; nothing held out: fit on all steps, take all `steps`
+    if patience:  # PAL: hold out a random fifth of the time steps
+        holdout = torch.rand(agent_mask.shape, device=agent_mask.device) < 0.2
+        if not (agent_mask & expert_mask & holdout).any():  # too short to hold a pair out; an empty loss is NaN
+            holdout, patience = torch.zeros_like(agent_mask), None
     best, since_best = float("inf"), 0
     for step in range(1, steps + 1):
         reward_net.train()
@@ -634,11 +639,11 @@ def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa,
         reward_optimizer.zero_grad()
         loss.backward()
         reward_optimizer.step()
-        if patience is not None:
+        if patience:
             reward_net.eval()
             with torch.no_grad():
-                held_out = reward_loss(reward_net, agent_sa, agent_mask & holdout, expert_sa, expert_mask & holdout, args)[0].item()
-            best, since_best = (held_out, 0) if held_out < best else (best, since_best + 1)
+                held_out_loss = reward_loss(reward_net, agent_sa, agent_mask & holdout, expert_sa, expert_mask & holdout, args)[0].item()
+            best, since_best = (held_out_loss, 0) if held_out_loss < best else (best, since_best + 1)
             if since_best >= patience:
                 break
     reward_net.eval()
@@ -714,7 +719,7 @@ if __name__ == "__main__":
     args.rollout_length = default_h if args.rollout_length is None else args.rollout_length
     args.penalty_coef = default_coef if args.penalty_coef is None else args.penalty_coef
     args.penalty = args.penalty or default_penalty
-    args.reward_steps = (PAL_REWARD_STEPS if args.leader == "pal" else 5) if args.reward_steps is None else args.reward_steps
+    args.reward_steps = (PAL_REWARD_STEPS if args.leader == "pal" else RAL_REWARD_STEPS) if args.reward_steps is None else args.reward_steps
     args.eval_env_id = args.eval_env_id or ENV_IDS[args.env]
     for flag in ("num_expert_trajs", "rollout_batch_size", "rollout_length", "model_retain_iterations", "iterations", "policy_steps",
                  "batch_size", "reward_horizon", "reward_every", "reward_steps", "eval_every", "eval_episodes", "save_every"):
@@ -742,7 +747,7 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     ONEDNN_GEMMS = args.onednn and device.type == "cpu"
-    if args.cuda_graph_updates < 0 or args.cuda_graph_updates and device.type != "cuda":
+    if args.cuda_graph_updates < 0 or (args.cuda_graph_updates > 0 and device.type != "cuda"):
         raise SystemExit(f"error: --cuda-graph-updates {args.cuda_graph_updates}: needs a CUDA device and a count >= 1 "
                          "(0 runs SAC eagerly)")
     if args.cuda_graph_updates and args.policy_steps % args.cuda_graph_updates:
@@ -776,6 +781,7 @@ if __name__ == "__main__":
     model = load_world_model(world_model_path, args.env, obs_dim, act_dim, device, dataset_path, args.penalty_members)
     done_fn = TERMINATION_FNS[args.env]
 
+    # Alg. 1 line 1: policy, critics and reward net
     actor = Actor(obs_dim, act_dim).to(device)
     qf = TwinQ(obs_dim, act_dim).to(device)
     qf_target = TwinQ(obs_dim, act_dim).to(device)
@@ -845,27 +851,28 @@ if __name__ == "__main__":
         # the reward step on the rankings; done first so the reward answers the newest policy (PAL's follower)
         if (iteration - 1) % args.reward_every == 0:
             agent = rollout(actor, model, expert_obs[:, 0], args.reward_horizon, done_fn, args.penalty, args.bf16_rollouts)
-            agent_sa, agent_mask = torch.cat([agent["observations"], agent["actions"]], -1), agent["mask"]
+            agent_sa, agent_mask = torch.cat([agent["observations"], agent["actions"]], -1), agent["mask"]  # [N, H, d], [N, H]
             if args.leader == "pal":  # follower: refit on the newest rollouts until the held-out loss stops falling
                 reward_info = update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask,
                                             args.reward_steps, args.reward_patience or None, args)
             else:  # leader: a few small steps on rollouts drawn from all policies so far, each paired with its expert
                 agent_history.append((agent_sa, agent_mask))
-                history_sa, history_mask = (torch.cat(x) for x in zip(*agent_history))
-                pick = torch.randint(len(history_sa), (len(expert_sa),), device=device)
-                pair = pick % len(expert_sa)  # history rows are stored expert by expert, iteration after iteration
-                reward_info = update_reward(reward_net, reward_optimizer, history_sa[pick], history_mask[pick],
-                                            expert_sa[pair], expert_mask[pair], args.reward_steps, None, args)
+                history_sa, history_mask = (torch.cat(x) for x in zip(*agent_history))  # [updates so far * N, H, ...]
+                agent_rows = torch.randint(len(history_sa), (len(expert_sa),), device=device)
+                expert_rows = agent_rows % len(expert_sa)  # history row j: update j // N's rollout from expert j % N's start
+                reward_info = update_reward(reward_net, reward_optimizer, history_sa[agent_rows], history_mask[agent_rows],
+                                            expert_sa[expert_rows], expert_mask[expert_rows], args.reward_steps, None, args)
         reward_time = time.time() - iteration_start
 
-        # Alg. 1 line 8 (MOPO): branch from dataset states (and expert states, if asked) in the model, keep the steps
-        # taken before termination
+        # model rollouts, the data of Alg. 1 lines 8-9 (MOPO): branch from dataset states (and expert states, if asked),
+        # keeping each branch up to and including the step that ends it
         phase_start = time.time()
-        starts = dataset["observations"][torch.randint(len(dataset["observations"]), (args.rollout_batch_size - num_expert_starts,), device=device)]
+        start_rows = torch.randint(len(dataset["observations"]), (args.rollout_batch_size - num_expert_starts,), device=device)
+        starts = dataset["observations"][start_rows]
         if num_expert_starts:
             starts = torch.cat([starts, expert_states[torch.randint(len(expert_states), (num_expert_starts,), device=device)]])
         branch = rollout(actor, model, starts, args.rollout_length, done_fn, args.penalty, args.bf16_rollouts)
-        buffer.add({k: v[branch["mask"]] for k, v in branch.items() if k != "mask"})
+        buffer.add({k: v[branch["mask"]] for k, v in branch.items() if k != "mask"})  # [N, h, ...] -> [steps kept, ...]
         rollout_time = time.time() - phase_start
 
         # Alg. 1 lines 8-9: SAC on r(s, a) - lambda * U(s, a), rewards labelled with the current reward net
@@ -886,7 +893,8 @@ if __name__ == "__main__":
         sac_updates += args.policy_steps
         sac_time = time.time() - phase_start
 
-        # logging: one host sync per iteration
+        # logging: the logged tensors come to the host here, together (the rollouts' boolean masks and PAL's held-out
+        # losses are an iteration's only other syncs)
         logged = {f"losses/{k}": v for k, v in sac_info.items()}
         logged.update({"losses/reward_loss": reward_info["reward_loss"], "reward/agent_mean": reward_info["agent_mean"],
                        "reward/expert_mean": reward_info["expert_mean"], "reward/steps": reward_info["steps"],

@@ -1,6 +1,6 @@
 """Train the world model of rankirl: an ensemble of Gaussian dynamics models on offline (s, a, s').
 
-Step 1 of Algorithm 1 in "Ranking Games Meet Generative World Models for Offline Inverse Reinforcement
+Line 2 of Algorithm 1 in "Ranking Games Meet Generative World Models for Offline Inverse Reinforcement
 Learning" (Phan & Nguyen), following the world model of Offline ML-IRL (Zeng et al., NeurIPS 2023,
 arXiv 2302.07457), itself MOPO's (Yu et al., NeurIPS 2020, arXiv 2005.13239) and MBPO's (Janner et al. 2019).
 
@@ -46,7 +46,7 @@ class Args:
     num_members: int = 7
     """ensemble size E"""
     num_elites: int = 5
-    """members with the lowest holdout MSE, the only ones used in rollouts"""
+    """members with the lowest holdout MSE: they make the rollouts' next states (and, by default, U)"""
     hidden_dim: int = 200
     """width of each hidden layer"""
     num_layers: int = 4
@@ -253,7 +253,8 @@ class GaussianEnsemble(nn.Module):
 
 
 def gaussian_nll(model: GaussianEnsemble, obs, act, delta) -> torch.Tensor:
-    """Sum over members of the mean Gaussian NLL (constants dropped), plus the 0.01 log-variance bound term."""
+    """Sum over members of twice the mean Gaussian NLL, constants dropped (as MBPO's code), plus the 0.01
+    log-variance bound term."""
     mean, logvar = model(obs, act)
     nll = (((mean - delta) ** 2) * torch.exp(-logvar) + logvar).mean(dim=(1, 2)).sum()
     return nll + 0.01 * (model.max_logvar.sum() - model.min_logvar.sum())
@@ -279,7 +280,7 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
     model.input_mean.copy_(inputs.mean(0))
     model.input_std.copy_(inputs.std(0).clamp_min(1e-6))
 
-    per_member = [p for layer in model.layers for p in (layer.weight, layer.bias)]
+    member_params = [p for layer in model.layers for p in (layer.weight, layer.bias)]  # each [E, ...]: member axis first
     optimizer = torch.optim.Adam(
         [{"params": [layer.weight], "weight_decay": wd} for layer, wd in zip(model.layers, model.weight_decays(len(model.layers) - 1), strict=True)]
         + [{"params": [layer.bias for layer in model.layers] + [model.max_logvar, model.min_logvar], "weight_decay": 0.0}],
@@ -287,14 +288,14 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
         fused=True,  # one kernel for all parameters
     )
     # each member trains on its own bootstrap resample of the training set, visited in its own order
-    bootstrap = train[torch.randint(len(train), (num_members, len(train)), device=device)]
+    bootstrap = train[torch.randint(len(train), (num_members, len(train)), device=device)]  # [E, N_train] row indices
     best_mse = holdout_mse(model, obs[holdout], act[holdout], delta[holdout])
-    best_weights = [p.detach().clone() for p in per_member]
+    best_weights = [p.detach().clone() for p in member_params]
     epochs_since_improvement, epoch, history = 0, 0, []
     start = time.time()
     while args.max_epochs is None or epoch < args.max_epochs:
         epoch += 1
-        order = bootstrap.gather(1, torch.argsort(torch.rand(num_members, len(train), device=device), dim=1))
+        order = bootstrap.gather(1, torch.argsort(torch.rand(num_members, len(train), device=device), dim=1))  # [E, N_train]
         total_nll = torch.zeros((), device=device)
         steps = max(1, len(train) // args.batch_size)
         for batch in order[:, : steps * args.batch_size].split(args.batch_size, dim=1):  # [E, B] indices
@@ -307,7 +308,7 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
         mse = holdout_mse(model, obs[holdout], act[holdout], delta[holdout])
         improved = (best_mse - mse) / best_mse > 0.01
         with torch.no_grad():
-            for p, best in zip(per_member, best_weights):
+            for p, best in zip(member_params, best_weights):
                 best[improved] = p[improved]
         best_mse = torch.where(improved, mse, best_mse)
         epochs_since_improvement = 0 if improved.any() else epochs_since_improvement + 1
@@ -319,20 +320,20 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
             writer.add_scalar("losses/holdout_mse", mse.mean().item(), epoch)
             writer.add_scalar("losses/best_holdout_mse", best_mse.mean().item(), epoch)
             writer.add_scalar("charts/steps_per_s", epoch * steps / elapsed, epoch)
-        left = args.patience - epochs_since_improvement
-        if args.max_epochs is not None:
-            left = min(left, args.max_epochs - epoch) if epochs_since_improvement else args.max_epochs - epoch
+        soonest = args.patience - epochs_since_improvement  # epochs left if no member improves again
+        latest = None if args.max_epochs is None else args.max_epochs - epoch
         print(
             f"epoch {epoch}: train nll {train_nll:.3f}, holdout mse {mse.mean().item():.5f} (best {best_mse.mean().item():.5f}), "
             f"no gain for {epochs_since_improvement}/{args.patience} epochs | {epoch * steps / elapsed:.0f} steps/s, "
             f"{elapsed / epoch:.1f} s/epoch, "
-            + (f"at most {left * elapsed / epoch / 60:.1f} min left" if args.max_epochs is not None else f"stops in >= {left} epochs"),
+            + (f"stops in {min(soonest, latest)}-{latest} epochs, at most {latest * elapsed / epoch / 60:.1f} min left"
+               if latest is not None else f"stops in >= {soonest} epochs"),
             flush=True,
         )
         if epochs_since_improvement >= args.patience:
             break
     with torch.no_grad():
-        for p, best in zip(per_member, best_weights):
+        for p, best in zip(member_params, best_weights):
             p.copy_(best)
     model.elites.copy_(torch.argsort(best_mse)[: len(model.elites)])
     # raw MSEs cannot be compared across envs (walker2d's velocity deltas vary 25-40x more than hopper's): also report
@@ -351,6 +352,8 @@ def save_world_model(path: str, model: GaussianEnsemble, **info) -> None:
 
 
 def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device) -> GaussianEnsemble:
+    """The saved ensemble as trained, all members (the variants load theirs with their own copy, which also checks
+    the dataset and keeps only the elites by default)."""
     if not os.path.isfile(path):
         raise SystemExit(f"error: {path}: no world model there; train one with world_model.py")
     try:
@@ -370,6 +373,8 @@ def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device) ->
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    if args.num_elites > args.num_members:
+        raise SystemExit(f"error: --num-elites {args.num_elites} is more than --num-members {args.num_members}")
     save_path = args.save_path or os.path.join(args.output_dir, "world_models", f"{args.env}-{args.dataset}.pt")
     run_name = f"world_model__{args.env}-{args.dataset}__{args.seed}__{int(time.time())}"
     writer = SummaryWriter(os.path.join(args.output_dir, run_name))
@@ -388,8 +393,6 @@ if __name__ == "__main__":
     data = load_dataset(dataset_path, env_id)
     obs_dim, act_dim = data["observations"].shape[1], data["actions"].shape[1]
     print(f"{dataset_path}: {len(data['observations'])} transitions, obs {obs_dim}, act {act_dim}")
-    if args.num_elites > args.num_members:
-        raise SystemExit(f"error: --num-elites {args.num_elites} is more than --num-members {args.num_members}")
 
     config = dict(obs_dim=obs_dim, act_dim=act_dim, num_members=args.num_members, num_elites=args.num_elites,
                   hidden_dim=args.hidden_dim, num_layers=args.num_layers)

@@ -17,7 +17,7 @@ ONE_THREAD = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
 def pytest_configure(config):
-    # the v4 envs match D4RL's data (ANCHORS.md section 4); gymnasium's nudge towards v5 is noise here
+    # the v4 envs match D4RL's data (same dims and alive bonus); gymnasium's nudge towards v5 is noise here
     config.addinivalue_line("filterwarnings", "ignore:.*is out of date.*:DeprecationWarning")
 
 

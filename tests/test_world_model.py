@@ -304,7 +304,9 @@ def test_cli_end_to_end(tmp_path, hopper_file):
                          cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
     assert out.returncode == 0, out.stderr
     lines = out.stdout.strip().splitlines()
-    assert sum(line.startswith("epoch ") for line in lines) == 2 and "left" in lines[-2]
+    epochs = [line for line in lines if line.startswith("epoch ")]
+    # at --max-epochs 2: after epoch 1, one more (early stopping's 5 would be later); after epoch 2, none
+    assert len(epochs) == 2 and "stops in 1-1 epochs, at most" in epochs[0] and epochs[1].endswith("stops in 0-0 epochs, at most 0.0 min left")
     assert lines[-1].endswith(f"saved {save}") and "holdout mse" in lines[-1] and "of the targets' variance" in lines[-1]
     checkpoint = torch.load(save, weights_only=True)
     assert {"state_dict", "config", "env", "dataset_path", "elites", "holdout_mse", "holdout_target_variance", "args"} <= set(checkpoint)
@@ -343,7 +345,9 @@ def test_cli_onednn_trains_like_the_default_path(tmp_path, hopper_file):
 
 def test_cli_bad_input_is_one_clean_line(tmp_path, hopper_file):
     for flags, needle in [(["--dataset-path", str(tmp_path / "nope.hdf5")], "nope.hdf5: no such file"),
-                          (["--dataset-path", hopper_file, "--num-elites", "8"], "--num-elites 8 is more than --num-members 7")]:
+                          (["--dataset-path", hopper_file, "--num-elites", "8"], "--num-elites 8 is more than --num-members 7"),
+                          # a bad flag is caught before any data is looked for
+                          (["--dataset-path", str(tmp_path / "nope.hdf5"), "--num-elites", "8"], "--num-elites 8 is more than")]:
         out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", *flags, "--no-cuda", "--output-dir", str(tmp_path)],
                              cwd=ROOT, capture_output=True, text=True, timeout=120, env=ONE_THREAD)
         assert out.returncode != 0 and "Traceback" not in out.stderr
