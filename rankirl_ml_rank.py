@@ -631,7 +631,7 @@ def ranking_loss(reward_net: RewardNet, agent_sa, agent_mask, expert_sa, expert_
     sa [N, H, d], mask [N, H] -> (loss, agent rewards, expert rewards)"""
     pair = agent_mask & expert_mask
     # lambda_p, the agent's share, falls from level to level; 1 - lambda_p is rank_targets' alpha, so mix p regresses
-    # to targets[p] (section 3.2.1's label rho^A = rho_{lambda_0}, lambda_0 = 0, runs the other way; its formula does not)
+    # to targets[p] (section 3.2.1's formula and example; its labels lambda_0 = 0 for rho^A, 1 for rho^E, run the other way)
     lam = 1 - torch.linspace(0, 1, args.rank_levels, device=agent_sa.device)[1:-1, None, None]  # [levels - 2, 1, 1]
     mixes = mixup(agent_sa[pair], expert_sa[pair], lam)  # [levels - 2, pairs, d]
     agent, expert = agent_sa[agent_mask], expert_sa[expert_mask]
