@@ -93,8 +93,11 @@ summary = dict(env=env, minutes=minutes, stage_minutes=stage_minutes, random_ret
 for variant, (run_dir, rows) in runs.items():
     returns = [float(r["eval_return"]) for r in rows]
     final = float(np.mean(returns[-3:]))  # single evaluations swing: the mean of the last three
-    summary["variants"][variant] = dict(final_return=final, final_score=100 * (final - random_return) / (expert_return - random_return),
-                                        run_dir=run_dir)
+    # and the mean of the evaluations after the run's midpoint, which one swing at the end moves less
+    second_half = float(np.mean([float(r["eval_return"]) for r in rows if int(r["iteration"]) > int(rows[-1]["iteration"]) / 2]))
+    score = lambda ret: 100 * (ret - random_return) / (expert_return - random_return)  # noqa: E731
+    summary["variants"][variant] = dict(final_return=final, final_score=score(final), second_half_return=second_half,
+                                        second_half_score=score(second_half), run_dir=run_dir)
 with open(os.path.join(out, "summary.json.tmp"), "w") as f:
     json.dump(summary, f, indent=2)
 os.replace(os.path.join(out, "summary.json.tmp"), os.path.join(out, "summary.json"))

@@ -84,6 +84,9 @@ def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
         # the score is against the collected random and expert policies, as D4RL's is against its own
         random_return, expert_return = summary["random_return"], summary["expert_return"]
         assert v["final_score"] == pytest.approx(100 * (v["final_return"] - random_return) / (expert_return - random_return))
+        # the second half: evaluations after iteration 2 / 2, here iteration 2's alone
+        assert v["second_half_return"] == pytest.approx(returns[1])
+        assert v["second_half_score"] == pytest.approx(100 * (returns[1] - random_return) / (expert_return - random_return))
     assert summary["minutes"] == sum(summary["stage_minutes"].values()) > 0
     assert (tmp_path / "learning_curves.png").stat().st_size > 0
 
@@ -99,7 +102,9 @@ def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
     again = json.loads((tmp_path / "summary.json").read_text())
     assert again["variants"]["rank"]["run_dir"] == summary["variants"]["rank"]["run_dir"]
     with open(os.path.join(again["variants"]["rank"]["run_dir"], "progress.csv")) as f:
-        assert [int(r["iteration"]) for r in csv.DictReader(f)] == [1, 2, 3]
+        rows = list(csv.DictReader(f))
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
+    assert again["variants"]["rank"]["second_half_return"] == pytest.approx(np.mean([float(r["eval_return"]) for r in rows[1:]]))  # after 1.5
     assert again["variants"]["ml"] == summary["variants"]["ml"]  # finished: not run again
     assert (tmp_path / "times" / "collect").read_text() == collect_seconds
 
