@@ -5,6 +5,7 @@ import os
 import signal
 import subprocess
 import sys
+from dataclasses import asdict, replace
 
 import pytest
 import torch
@@ -178,3 +179,35 @@ def test_resume_refuses_another_run(data_flags, tmp_path):
         assert needle in out.stderr.strip().splitlines()[-1]
     out = run("rankirl_ml.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path), "--resume", str(tmp_path / "nothing"))
     assert out.returncode != 0 and "no checkpoint at" in out.stderr.strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize("name", ["rankirl_ml", "rankirl_rank", "rankirl_ml_rank"])
+def test_resume_checks_the_world_model_and_the_shapes_it_restores(tmp_path, name):
+    """The flags whose change the checkpoint could not carry: the world model, the rollout length (the model buffer's
+    size) and the reward horizon (RAL's history of [N, H] rollouts); --iterations may grow."""
+    script = load_script(name)
+    args = script.Args(world_model_path="wm.pt", rollout_length=5, reward_horizon=20, iterations=4)
+    path = str(tmp_path / "checkpoint.pt")
+    script.save_checkpoint(path, dict(variant=f"{name}.py", args=asdict(args)))
+    assert script.load_checkpoint(path, replace(args, iterations=8))["args"]["iterations"] == 4
+    for key, value, needle in [("world_model_path", "other.pt", "--world-model-path wm.pt, not other.pt"),
+                               ("rollout_length", 6, "--rollout-length 5, not 6"), ("reward_horizon", 30, "--reward-horizon 20, not 30"),
+                               ("env", "walker2d", "--env hopper, not walker2d"), ("expert_dataset_path", "e.hdf5", "--expert-dataset-path None, not e.hdf5")]:
+        with pytest.raises(SystemExit, match=needle):
+            script.load_checkpoint(path, replace(args, **{key: value}))
+
+
+def test_resumed_wall_time_continues_from_the_checkpoint(data_flags, tmp_path):
+    out = run("rankirl_ml.py", *data_flags, "--iterations", "1", "--output-dir", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-2000:]
+    run_dir = only_run_dir(tmp_path)
+    path = os.path.join(run_dir, "checkpoint.pt")
+    checkpoint = torch.load(path, weights_only=False)
+    checkpoint["wall_time_s"] += 1e6  # as if the first part had run for days
+    torch.save(checkpoint, path)
+    out = run("rankirl_ml.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path), "--resume", run_dir)
+    assert out.returncode == 0, out.stderr[-2000:]
+    with open(os.path.join(run_dir, "progress.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert [r["iteration"] for r in rows] == ["1", "2"] and float(rows[1]["wall_time_s"]) > 1e6
+    assert torch.load(path, weights_only=False)["wall_time_s"] > 1e6

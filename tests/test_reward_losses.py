@@ -229,3 +229,61 @@ def test_ml_loss_evaluates_agent_and_expert_in_one_batch_norm_pass():
     both = net(torch.cat([agent[mask], expert[mask]]))  # normalized together: separate passes would differ
     torch.testing.assert_close(agent_mean, both[:15].mean())
     torch.testing.assert_close(expert_mean, both[15:].mean())
+
+
+@pytest.mark.parametrize("module", [rank, ml_rank])
+def test_exp_beta_targets_are_convex_above_beta_zero(module):
+    """beta > 0 is the exp-beta formula too, not the linear case: below the chord, with growing increments."""
+    k = 10.0
+    convex = module.rank_targets(6, k, 1.0)
+    assert (convex[1:-1] < k * torch.linspace(0, 1, 6)[1:-1]).all()
+    assert (torch.diff(torch.diff(convex)) > 0).all()
+    assert convex[2].item() == pytest.approx(k * np.expm1(0.4) / np.expm1(1.0), rel=1e-6)
+
+
+@pytest.mark.parametrize("module", [rank, ml_rank])
+def test_default_targets_are_rank_games_for_mujoco(module):
+    """The defaults: k = 10, beta = -1 (rank-game's choice on MuJoCo locomotion), 6 levels agent to expert."""
+    args = module.Args()
+    alpha = np.linspace(0, 1, 6)
+    np.testing.assert_allclose(module.rank_targets(args.rank_levels, args.rank_k, args.rank_beta).numpy(),
+                               10 * np.expm1(-alpha) / np.expm1(-1.0), rtol=1e-6)
+
+
+def test_ml_plus_rank_weighs_the_two_terms_equally_by_default():
+    agent, agent_mask, expert, expert_mask = fixed_trajectories()
+    net = lambda sa: sa[:, 0] + 0.1 * sa[:, 1]
+    args = ml_rank.Args()
+    ml_part = ml.reward_loss(net, agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.0))[0]
+    rank_part = rank.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
+    total = ml_rank.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
+    assert total.item() == pytest.approx((ml_part + rank_part).item(), rel=1e-6)
+
+
+@pytest.mark.parametrize("module", [ml, rank, ml_rank])
+def test_pal_holds_out_a_fifth_of_both_sides_and_the_reward_ends_in_eval_mode(module):
+    """The held-out fifth is out of the fit for the agent's and the expert's steps alike; every update, with a held-out
+    set or none, hands the policy a reward in eval mode (batch norm on its running statistics)."""
+    torch.manual_seed(0)
+    agent, agent_mask, expert, expert_mask = fixed_trajectories(n=32, horizon=50)
+    args = module.Args()
+    calls, reward_loss = [], module.reward_loss  # (agent mask, expert mask, training or held out)
+
+    def recording_loss(reward_net, agent_sa, a_mask, expert_sa, e_mask, loss_args):
+        calls.append((a_mask.clone(), e_mask.clone(), torch.is_grad_enabled()))
+        return reward_loss(reward_net, agent_sa, a_mask, expert_sa, e_mask, loss_args)
+
+    net = module.RewardNet(14, 0)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(module, "reward_loss", recording_loss)
+        module.update_reward(net, torch.optim.Adam(net.parameters(), lr=1e-3), agent, agent_mask, expert, expert_mask, 3, 3, args)
+    (train_agent, train_expert, _), (held_agent, held_expert, _) = calls[0], calls[1]
+    assert calls[0][2] and not calls[1][2]
+    assert not (train_expert & held_expert).any() and ((train_expert | held_expert) == expert_mask).all()
+    assert ((train_agent | held_agent) == agent_mask).all()
+    fraction = held_expert.sum().item() / expert_mask.sum().item()
+    assert 0.15 < fraction < 0.25, fraction  # a fifth, of 1600 expert steps
+    assert not net.training
+    net.train()
+    info = module.update_reward(net, torch.optim.Adam(net.parameters(), lr=1e-3), agent, agent_mask, expert, expert_mask, 2, None, args)
+    assert info["steps"] == 2 and not net.training

@@ -746,3 +746,109 @@ def test_progress_csv_keeps_rows_from_before_a_new_column(variant, tmp_path):
         rows = list(csv.DictReader(f))
     assert rows == [dict(iteration="5", eval_return="1.5", episode_length=""), dict(iteration="10", eval_return="2.5", episode_length="7.0")]
     assert os.listdir(tmp_path) == ["progress.csv"]
+
+
+def test_sac_batch_draws_every_dataset_row_and_labels_without_a_graph(variant):
+    """Real rows come from the whole dataset, its last row included, and the labels carry no autograd graph back into
+    the reward net (they are computed under no_grad: SAC's targets are constants)."""
+    n = 40
+    dataset = dict(observations=torch.stack([torch.arange(n).float(), torch.zeros(n)], 1), actions=torch.zeros(n, 1),
+                   next_observations=torch.zeros(n, 2), terminals=torch.zeros(n, dtype=torch.bool))
+    buffer = variant.ModelBuffer(10, 2, 1, "cpu")
+    buffer.add(dict(observations=-torch.ones(10, 2), actions=torch.zeros(10, 1), next_observations=torch.zeros(10, 2),
+                    dones=torch.zeros(10, dtype=torch.bool), penalties=torch.ones(10)))
+    reward_net = variant.RewardNet(2, 1).eval()
+    torch.manual_seed(0)
+    seen = set()
+    for _ in range(100):
+        batch = variant.sac_batch(dataset, buffer, reward_net, 16, 8, penalty_coef=1.0)
+        seen |= set(batch["observations"][:8, 0].long().tolist())
+        assert not batch["rewards"].requires_grad and batch["rewards"].grad_fn is None
+    assert seen == set(range(n))
+
+
+def test_expert_trajectories_split_at_timeouts(variant, tmp_path):
+    """Episodes cut by a time limit end at their timeout flag, as terminated ones at their terminal flag; padding is 0 in
+    the actions as in the observations."""
+    episodes = collect_episodes("Hopper-v4", 200, seed=4, max_episode_steps=7)
+    path = str(write_d4rl(tmp_path / "expert.hdf5", episodes))
+    with h5py.File(path, "r") as f:
+        assert f["timeouts"][:-1].any()  # time limits inside the file, not only at its end
+    obs, act, mask = variant.load_expert_trajectories(path, "Hopper-v4", 8, 10)
+    for i, episode in enumerate(episodes[:8]):
+        n = len(episode)
+        assert mask[i].sum() == n <= 7
+        np.testing.assert_array_equal(obs[i, :n], np.array([step[0] for step in episode], np.float32))
+        np.testing.assert_array_equal(act[i, :n], np.array([step[1] for step in episode], np.float32))
+    assert (~mask).any() and (act[~mask] == 0).all() and (obs[~mask] == 0).all()
+
+
+RECORD_REWARD_UPDATES = """
+import ast, json, sys, types
+import torch
+path, out = sys.argv[1], sys.argv[2]
+sys.argv = [path] + sys.argv[3:]
+tree = ast.parse(open(path).read(), path)
+main = tree.body.pop()  # the `if __name__ == "__main__":` block, run below with two functions wrapped
+module = types.ModuleType("__main__")
+module.__file__ = path
+sys.modules["__main__"] = module
+ns = module.__dict__
+exec(compile(tree, path, "exec"), ns)
+calls, batches, update_reward, sac_batch = [], [], ns["update_reward"], ns["sac_batch"]
+
+def recording_update(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args):
+    history = torch.cat([sa for sa, _ in ns["agent_history"]])
+    rows = [next(j for j in range(len(history)) if torch.equal(history[j], row)) for row in agent_sa]  # which history row each is
+    paired = [torch.equal(expert_sa[i], ns["expert_sa"][j % len(ns["expert_sa"])]) for i, j in enumerate(rows)]
+    calls.append(dict(steps=steps, patience=patience, history=len(history), rows=rows, paired=paired))
+    return update_reward(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args)
+
+def recording_batch(dataset, buffer, reward_net, batch_size, num_real, penalty_coef):
+    batches.append((batch_size, num_real))
+    return sac_batch(dataset, buffer, reward_net, batch_size, num_real, penalty_coef)
+
+ns["update_reward"], ns["sac_batch"] = recording_update, recording_batch
+exec(compile(ast.Module(body=main.body, type_ignores=[]), path, "exec"), ns)
+json.dump(dict(calls=calls, batches=sorted(set(batches))), open(out, "w"))
+"""
+
+
+def test_ral_reward_steps_pair_each_history_rollout_with_its_expert(tmp_path, hopper_file, hopper_expert_file, world_model_file):
+    """RAL's reward update, as the main loop calls it: --reward-steps fixed steps (no early stopping) on N rows drawn from
+    every rollout so far (not only the first), each paired with the expert trajectory it started from (history row j
+    with expert j % N); SAC's batches hold int(batch_size * real_ratio) dataset rows."""
+    n_trajs = 5
+    out = subprocess.run([sys.executable, "-c", RECORD_REWARD_UPDATES, "rankirl_rank.py", str(tmp_path / "calls.json"), "--env", "hopper",
+                          "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file, "--world-model-path", world_model_file,
+                          "--output-dir", str(tmp_path), "--leader", "ral", "--iterations", "4", "--policy-steps", "2",
+                          "--rollout-batch-size", "32", "--rollout-length", "2", "--eval-every", "4", "--eval-episodes", "1",
+                          "--num-expert-trajs", str(n_trajs), "--reward-horizon", "30", "--real-ratio", "0.25", "--no-cuda"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
+    assert out.returncode == 0, out.stderr[-3000:]
+    recorded = json.load(open(tmp_path / "calls.json"))
+    calls = recorded["calls"]
+    assert [c["history"] for c in calls] == [n_trajs, 2 * n_trajs, 3 * n_trajs, 4 * n_trajs]
+    assert all(c["steps"] == 5 and c["patience"] is None for c in calls)  # RAL_REWARD_STEPS, fixed
+    assert all(len(c["rows"]) == n_trajs and all(c["paired"]) for c in calls)
+    assert max(j for c in calls for j in c["rows"]) >= n_trajs  # later rollouts are drawn too
+    assert recorded["batches"] == [[256, 64]]
+
+
+@pytest.mark.parametrize("env, dataset, leader, expected", [
+    # (rollout_length, penalty_coef, penalty, reward_steps, eval_env_id): Offline ML-IRL's per-task configs; expert data
+    # borrows medium-expert's, random data medium-replay's
+    ("hopper", "random", "pal", (43, 5.90, "max-std", 50, "Hopper-v4")),
+    ("halfcheetah", "expert", "ral", (5, 4.56, "max-std", 5, "HalfCheetah-v4")),
+    ("walker2d", "medium", "pal", (37, 0.99, "ensemble-std", 50, "Walker2d-v4")),
+])
+def test_task_defaults_resolve_per_env_and_dataset(tmp_path, env, dataset, leader, expected):
+    """The flags left to their per-task defaults, as args.json records them (written before any data is read: here the
+    run stops at its missing dataset)."""
+    out = run_script("rankirl_rank", "--env", env, "--dataset", dataset, "--leader", leader, "--dataset-path", str(tmp_path / "none.hdf5"),
+                     "--output-dir", str(tmp_path), "--no-cuda")
+    _clean_error(out, "none.hdf5", "no such file")
+    (run_dir,) = os.listdir(tmp_path)
+    with open(tmp_path / run_dir / "args.json") as f:
+        saved = json.load(f)
+    assert (saved["rollout_length"], saved["penalty_coef"], saved["penalty"], saved["reward_steps"], saved["eval_env_id"]) == expected

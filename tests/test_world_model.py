@@ -464,3 +464,15 @@ def test_a_last_row_without_an_end_flag_is_dropped_without_next_observations(tmp
         f["terminals"][-1], f["timeouts"][-1] = False, False
     data = wm.load_dataset(str(path), "Hopper-v4")
     assert len(data["observations"]) == sum(len(e) for e in episodes) - len(episodes)
+
+
+def test_find_dataset_uses_a_file_already_in_the_data_dir(tmp_path, hopper_file, monkeypatch):
+    name = wm.d4rl_file_name("hopper", "medium-replay")
+    os.symlink(hopper_file, tmp_path / name)
+
+    def no_download(url, path):
+        raise AssertionError(f"downloaded {url}")
+
+    monkeypatch.setattr(wm, "download", no_download)
+    assert wm.find_dataset("hopper", "medium-replay", str(tmp_path), None) == str(tmp_path / name)
+    assert wm.find_dataset("hopper", "expert", str(tmp_path), "given.hdf5") == "given.hdf5"  # --dataset-path: taken as it is
