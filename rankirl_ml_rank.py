@@ -887,7 +887,7 @@ if __name__ == "__main__":
             agent_sa, agent_mask = torch.cat([agent["observations"], agent["actions"]], -1), agent["mask"]  # [N, H, d], [N, H]
             if args.leader == "pal":  # follower: refit on the newest rollouts until the held-out loss stops falling
                 reward_info = update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask,
-                                            args.reward_steps, args.reward_patience or None, args)
+                                            args.reward_steps, args.reward_patience, args)
             else:  # leader: a few small steps on rollouts drawn from all policies so far, each paired with its expert
                 agent_history.append((agent_sa, agent_mask))
                 history_sa, history_mask = (torch.cat(x) for x in zip(*agent_history))  # [updates so far * N, H, ...]

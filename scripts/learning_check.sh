@@ -94,7 +94,7 @@ for variant, (run_dir, rows) in runs.items():
     returns = [float(r["eval_return"]) for r in rows]
     final = float(np.mean(returns[-3:]))  # single evaluations swing: the mean of the last three
     # and the mean of the evaluations after the run's midpoint, which one swing at the end moves less
-    second_half = float(np.mean([float(r["eval_return"]) for r in rows if int(r["iteration"]) > int(rows[-1]["iteration"]) / 2]))
+    second_half = float(np.mean([ret for r, ret in zip(rows, returns) if int(r["iteration"]) > int(rows[-1]["iteration"]) / 2]))
     score = lambda ret: 100 * (ret - random_return) / (expert_return - random_return)  # noqa: E731
     summary["variants"][variant] = dict(final_return=final, final_score=score(final), second_half_return=second_half,
                                         second_half_score=score(second_half), run_dir=run_dir)
