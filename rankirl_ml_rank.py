@@ -268,7 +268,8 @@ def load_expert_trajectories(path: str, env_id: str, num_trajs: int, horizon: in
     if len(ends) == 0 or ends[-1] != len(data["observations"]):
         ends = np.append(ends, len(data["observations"]))
     if num_trajs > len(ends):
-        raise SystemExit(f"error: {path}: --num-expert-trajs {num_trajs} asked for, but the file has only {len(ends)} trajectories")
+        raise SystemExit(f"error: {path}: --num-expert-trajs {num_trajs} asked for, "
+                         f"but the file has only {len(ends)} trajectories")
     starts = np.concatenate([[0], ends[:-1]])
     obs = np.zeros((num_trajs, horizon, data["observations"].shape[1]), np.float32)
     actions = np.zeros((num_trajs, horizon, data["actions"].shape[1]), np.float32)
@@ -340,7 +341,8 @@ class EnsembleLinear(nn.Module):
 class GaussianEnsemble(nn.Module):
     """mu_i(s, a), log sigma_i^2(s, a) of the state change, for i = 1..E."""
 
-    def __init__(self, obs_dim: int, act_dim: int, num_members: int = 7, num_elites: int = 5, hidden_dim: int = 200, num_layers: int = 4):
+    def __init__(self, obs_dim: int, act_dim: int, num_members: int = 7, num_elites: int = 5, hidden_dim: int = 200,
+                 num_layers: int = 4):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden_dim] * num_layers + [2 * obs_dim]
         self.layers = nn.ModuleList(EnsembleLinear(num_members, i, o) for i, o in zip(dims[:-1], dims[1:]))
@@ -364,21 +366,24 @@ class GaussianEnsemble(nn.Module):
         return mean, logvar
 
 
-def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device, dataset_path: str, penalty_members: str = "elites") -> GaussianEnsemble:
+def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device, dataset_path: str,
+                     penalty_members: str = "elites") -> GaussianEnsemble:
     if not os.path.isfile(path):
         raise SystemExit(f"error: {path}: no world model there; train one with world_model.py")
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
         config = checkpoint["config"]
     except Exception as e:
-        raise SystemExit(f"error: {path}: not a rankirl world model ({type(e).__name__}); train one with world_model.py")  # torch's text spans lines
+        raise SystemExit(f"error: {path}: not a rankirl world model ({type(e).__name__}); "
+                         "train one with world_model.py")  # torch's text spans lines
     if checkpoint["env"] != env or (config["obs_dim"], config["act_dim"]) != (obs_dim, act_dim):
         raise SystemExit(
             f"error: {path}: world model for {checkpoint['env']} (obs {config['obs_dim']}, act {config['act_dim']}), "
             f"not {env} (obs {obs_dim}, act {act_dim}); pass the right --world-model-path"
         )
     if checkpoint.get("dataset_path", os.path.abspath(dataset_path)) != os.path.abspath(dataset_path):
-        print(f"warning: {path} was trained on {checkpoint['dataset_path']}, not on this run's {os.path.abspath(dataset_path)}")
+        print(f"warning: {path} was trained on {checkpoint['dataset_path']}, "
+              f"not on this run's {os.path.abspath(dataset_path)}")
     model = GaussianEnsemble(**config).to(device)
     model.load_state_dict(checkpoint["state_dict"])
     if penalty_members == "elites":  # the other members would never be used: drop them
@@ -437,7 +442,8 @@ def model_step(model: GaussianEnsemble, obs: torch.Tensor, act: torch.Tensor, pe
 
 
 @torch.no_grad()
-def rollout(actor, model: GaussianEnsemble, start_obs: torch.Tensor, horizon: int, done_fn, penalty: str, bf16: bool = False) -> dict:
+def rollout(actor, model: GaussianEnsemble, start_obs: torch.Tensor, horizon: int, done_fn, penalty: str,
+            bf16: bool = False) -> dict:
     """Roll the stochastic policy `horizon` steps in the model from each start state. Returns [N, H, ...] tensors
     and `mask` [N, H], true up to and including the step whose next state ends the branch."""
     obs = start_obs
@@ -448,7 +454,8 @@ def rollout(actor, model: GaussianEnsemble, start_obs: torch.Tensor, horizon: in
             act, _ = actor.sample(obs)
         next_obs, uncertainty = model_step(model, obs, act, penalty, bf16)
         done = done_fn(next_obs)
-        steps.append(dict(observations=obs, actions=act, next_observations=next_obs, dones=done, penalties=uncertainty, mask=alive))
+        steps.append(dict(observations=obs, actions=act, next_observations=next_obs, dones=done, penalties=uncertainty,
+                          mask=alive))
         alive = alive & ~done
         obs = torch.where(alive[:, None], next_obs, obs)  # frozen after termination, so it cannot diverge
     return {k: torch.stack([step[k] for step in steps], dim=1) for k in steps[0]}
@@ -536,7 +543,8 @@ def sac_batch(dataset: dict, buffer: ModelBuffer, reward_net, batch_size: int, n
     return batch
 
 
-def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_optimizer, alpha_optimizer, args, target_entropy):
+def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_optimizer, alpha_optimizer, args,
+               target_entropy):
     """One SAC step on a batch whose `rewards` are already labelled. Returns losses as tensors (no host sync)."""
     alpha = log_alpha.exp().detach()
     with torch.no_grad():
@@ -654,7 +662,8 @@ def reward_loss(reward_net: RewardNet, agent_sa, agent_mask, expert_sa, expert_m
 # ---- end of the reward loss ----
 
 
-def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps: int, patience: Optional[int], args) -> dict:
+def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps: int,
+                  patience: Optional[int], args) -> dict:
     """`steps` gradient steps on the reward loss. With a `patience` (PAL), a random fifth of the time steps is
     held out and the update stops once its loss, measured as the policy will see the reward (eval mode), has
     not fallen for `patience` steps."""
@@ -666,14 +675,16 @@ def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa,
     best, since_best = float("inf"), 0
     for step in range(1, steps + 1):
         reward_net.train()
-        loss, agent_mean, expert_mean = reward_loss(reward_net, agent_sa, agent_mask & ~holdout, expert_sa, expert_mask & ~holdout, args)
+        loss, agent_mean, expert_mean = reward_loss(reward_net, agent_sa, agent_mask & ~holdout, expert_sa,
+                                                    expert_mask & ~holdout, args)
         reward_optimizer.zero_grad()
         loss.backward()
         reward_optimizer.step()
         if patience:
             reward_net.eval()
             with torch.no_grad():
-                held_out_loss = reward_loss(reward_net, agent_sa, agent_mask & holdout, expert_sa, expert_mask & holdout, args)[0].item()
+                held_out_loss = reward_loss(reward_net, agent_sa, agent_mask & holdout, expert_sa,
+                                            expert_mask & holdout, args)[0].item()
             best, since_best = (held_out_loss, 0) if held_out_loss < best else (best, since_best + 1)
             if since_best >= patience:
                 break
@@ -721,8 +732,8 @@ def write_csv(path: str, rows: list) -> None:
 
 # what a resumed run must share with the original: its data, seed and game, its world model, and the shapes of the
 # model buffer and RAL's rollout history that the checkpoint restores (--iterations may grow, to extend a run)
-RUN_IDENTITY = ("env", "dataset", "dataset_path", "expert_dataset_path", "num_expert_trajs", "seed", "leader", "world_model_path",
-                "rollout_batch_size", "rollout_length", "model_retain_iterations", "reward_horizon")
+RUN_IDENTITY = ("env", "dataset", "dataset_path", "expert_dataset_path", "num_expert_trajs", "seed", "leader",
+                "world_model_path", "rollout_batch_size", "rollout_length", "model_retain_iterations", "reward_horizon")
 
 
 def save_checkpoint(path: str, state: dict) -> None:
@@ -736,7 +747,8 @@ def load_checkpoint(path: str, args: Args) -> dict:
         raise SystemExit(f"error: --resume: no checkpoint at {path}")
     checkpoint = torch.load(path, map_location="cpu", weights_only=False)  # our own file: it holds RNG states
     if checkpoint["variant"] != os.path.basename(__file__):
-        raise SystemExit(f"error: {path} is a run of {checkpoint['variant']}, not {os.path.basename(__file__)}; resume it with that script")
+        raise SystemExit(f"error: {path} is a run of {checkpoint['variant']}, not {os.path.basename(__file__)}; "
+                         "resume it with that script")
     for key in RUN_IDENTITY:
         if checkpoint["args"][key] != getattr(args, key):
             raise SystemExit(f"error: {path} was run with --{key.replace('_', '-')} {checkpoint['args'][key]}, "
@@ -750,12 +762,14 @@ if __name__ == "__main__":
     args.rollout_length = default_h if args.rollout_length is None else args.rollout_length
     args.penalty_coef = default_coef if args.penalty_coef is None else args.penalty_coef
     args.penalty = args.penalty or default_penalty
-    args.reward_steps = (PAL_REWARD_STEPS if args.leader == "pal" else RAL_REWARD_STEPS) if args.reward_steps is None else args.reward_steps
+    args.reward_steps = ((PAL_REWARD_STEPS if args.leader == "pal" else RAL_REWARD_STEPS) if args.reward_steps is None
+                         else args.reward_steps)
     args.eval_env_id = args.eval_env_id or ENV_IDS[args.env]
     if args.rank_levels < 2:
         raise SystemExit(f"error: --rank-levels {args.rank_levels}: need at least 2 levels, the agent's and the expert's")
-    for flag in ("num_expert_trajs", "rollout_batch_size", "rollout_length", "model_retain_iterations", "iterations", "policy_steps",
-                 "batch_size", "reward_horizon", "reward_every", "reward_steps", "eval_every", "eval_episodes", "save_every"):
+    for flag in ("num_expert_trajs", "rollout_batch_size", "rollout_length", "model_retain_iterations", "iterations",
+                 "policy_steps", "batch_size", "reward_horizon", "reward_every", "reward_steps", "eval_every",
+                 "eval_episodes", "save_every"):
         if getattr(args, flag) < 1:
             raise SystemExit(f"error: --{flag.replace('_', '-')} {getattr(args, flag)}: must be at least 1")
     if args.rank_coef < 0:
@@ -784,7 +798,8 @@ if __name__ == "__main__":
         raise SystemExit(f"error: --cuda-graph-updates {args.cuda_graph_updates}: needs a CUDA device and a count >= 1 "
                          "(0 runs SAC eagerly)")
     if args.cuda_graph_updates and args.policy_steps % args.cuda_graph_updates:
-        raise SystemExit(f"error: --cuda-graph-updates {args.cuda_graph_updates} must divide --policy-steps {args.policy_steps}")
+        raise SystemExit(f"error: --cuda-graph-updates {args.cuda_graph_updates} must divide "
+                         f"--policy-steps {args.policy_steps}")
     if ONEDNN_GEMMS and not (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")):
         raise SystemExit("error: --onednn: this PyTorch build has no oneDNN linear op; run without --onednn")
 
@@ -828,8 +843,10 @@ if __name__ == "__main__":
     q_optimizer = torch.optim.Adam(qf.parameters(), lr=args.q_lr, fused=True, capturable=graphs)
     alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True, capturable=graphs)
     reward_net = RewardNet(obs_dim, act_dim).to(device).eval()
-    reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=args.reward_lr, weight_decay=args.reward_weight_decay, fused=True)
-    buffer = ModelBuffer(args.model_retain_iterations * args.rollout_batch_size * args.rollout_length, obs_dim, act_dim, device)
+    reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=args.reward_lr,
+                                        weight_decay=args.reward_weight_decay, fused=True)
+    buffer = ModelBuffer(args.model_retain_iterations * args.rollout_batch_size * args.rollout_length,
+                         obs_dim, act_dim, device)
     num_real = int(args.batch_size * args.real_ratio)
     expert_states, num_expert_starts = expert_obs[expert_mask], int(args.rollout_batch_size * args.expert_start_ratio)
     agent_history = []  # RAL's reward learns from every agent rollout so far
@@ -871,7 +888,8 @@ if __name__ == "__main__":
         """num_updates SAC updates, each on a fresh batch; returns the last one's losses"""
         for _ in range(num_updates):
             batch = sac_batch(dataset, buffer, reward_net, args.batch_size, num_real, args.penalty_coef)
-            info = sac_update(batch, actor, qf, qf_target, log_alpha, actor_optimizer, q_optimizer, alpha_optimizer, args, target_entropy)
+            info = sac_update(batch, actor, qf, qf_target, log_alpha, actor_optimizer, q_optimizer, alpha_optimizer,
+                              args, target_entropy)
         return info
 
     sac_graph, graph_buffer_size = None, None
@@ -949,8 +967,8 @@ if __name__ == "__main__":
             returns, lengths = evaluate(actor, args.eval_env_id, args.eval_episodes, args.seed)
             scores = normalized_score(args.env, returns)
             # short episodes in an env that terminates show a policy that falls, whatever its return
-            logged.update({"eval/return": returns.mean(), "eval/normalized_score": scores.mean(), "eval/episode_length": lengths.mean(),
-                           "time/eval_s": time.time() - phase_start})
+            logged.update({"eval/return": returns.mean(), "eval/normalized_score": scores.mean(),
+                           "eval/episode_length": lengths.mean(), "time/eval_s": time.time() - phase_start})
             progress.append(dict(iteration=iteration, sac_updates=sac_updates, wall_time_s=round(time.time() - start_time, 2),
                                  eval_return=returns.mean(), eval_return_std=returns.std(), normalized_score=scores.mean(),
                                  normalized_score_std=scores.std(), episode_length=lengths.mean()))
@@ -959,12 +977,15 @@ if __name__ == "__main__":
             writer.add_scalar(k, v, iteration)
 
         seconds_per_iteration = (time.time() - start_time) / iteration
-        print(f"iter {iteration}/{args.iterations} | qf {logged['losses/qf_loss']:.3f} actor {logged['losses/actor_loss']:.2f} "
-              f"alpha {logged['losses/alpha']:.3f} | reward expert {logged['reward/expert_mean']:.2f} agent "
-              f"{logged['reward/agent_mean']:.2f} ({reward_info['steps']} steps) | penalty {logged['model/penalty_mean']:.3f}"
-              + (f" | eval {logged['eval/return']:.0f} score {logged['eval/normalized_score']:.1f} length {logged['eval/episode_length']:.0f}"
+        print(f"iter {iteration}/{args.iterations} | qf {logged['losses/qf_loss']:.3f} "
+              f"actor {logged['losses/actor_loss']:.2f} alpha {logged['losses/alpha']:.3f} | reward expert "
+              f"{logged['reward/expert_mean']:.2f} agent {logged['reward/agent_mean']:.2f} "
+              f"({reward_info['steps']} steps) | penalty {logged['model/penalty_mean']:.3f}"
+              + (f" | eval {logged['eval/return']:.0f} score {logged['eval/normalized_score']:.1f} "
+                 f"length {logged['eval/episode_length']:.0f}"
                  if "eval/return" in logged else "")
-              + f" | {seconds_per_iteration:.1f} s/iter, {seconds_per_iteration * (args.iterations - iteration) / 60:.1f} min left",
+              + f" | {seconds_per_iteration:.1f} s/iter, "
+                f"{seconds_per_iteration * (args.iterations - iteration) / 60:.1f} min left",
               flush=True)
 
         if stop_requests or iteration % args.save_every == 0 or iteration == args.iterations:
@@ -978,13 +999,15 @@ if __name__ == "__main__":
                 args=asdict(args), variant=os.path.basename(__file__)))
             last_saved = iteration
         if stop_requests:
-            command = " ".join([os.path.basename(__file__)] + [a for a in sys.argv[1:] if a != "--resume" and a != args.resume])
-            print(f"stopped by {stop_requests[0]} after iteration {iteration}; resume with: python {command} --resume {run_dir}")
+            command = " ".join([os.path.basename(__file__)]
+                               + [a for a in sys.argv[1:] if a != "--resume" and a != args.resume])
+            print(f"stopped by {stop_requests[0]} after iteration {iteration}; "
+                  f"resume with: python {command} --resume {run_dir}")
             writer.close()
             sys.exit(0)
 
     writer.close()
     last = progress[-1]
     print(f"final normalized score {last['normalized_score']:.1f} +- {last['normalized_score_std']:.1f} "
-          f"(return {last['eval_return']:.1f} +- {last['eval_return_std']:.1f}, {args.eval_episodes} episodes of {last['episode_length']:.0f} "
-          f"steps on average); run in {run_dir}")
+          f"(return {last['eval_return']:.1f} +- {last['eval_return_std']:.1f}, {args.eval_episodes} episodes of "
+          f"{last['episode_length']:.0f} steps on average); run in {run_dir}")

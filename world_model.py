@@ -228,7 +228,8 @@ class GaussianEnsemble(nn.Module):
         7.5e-5, 1e-4) for 4 hidden layers; other depths keep 7.5e-5 for the layers after the second."""
         return ([2.5e-5, 5e-5] + [7.5e-5] * num_layers)[:num_layers] + [1e-4]
 
-    def __init__(self, obs_dim: int, act_dim: int, num_members: int = 7, num_elites: int = 5, hidden_dim: int = 200, num_layers: int = 4):
+    def __init__(self, obs_dim: int, act_dim: int, num_members: int = 7, num_elites: int = 5, hidden_dim: int = 200,
+                 num_layers: int = 4):
         super().__init__()
         dims = [obs_dim + act_dim] + [hidden_dim] * num_layers + [2 * obs_dim]
         self.layers = nn.ModuleList(EnsembleLinear(num_members, i, o) for i, o in zip(dims[:-1], dims[1:]))
@@ -263,7 +264,8 @@ def gaussian_nll(model: GaussianEnsemble, obs, act, delta) -> torch.Tensor:
 @torch.no_grad()
 def holdout_mse(model: GaussianEnsemble, obs, act, delta, chunk: int = 16384) -> torch.Tensor:
     """Squared error of each member's mean prediction, averaged over state dims and samples: [E]."""
-    errors = [((model(o, a)[0] - d) ** 2).mean(-1).sum(-1) for o, a, d in zip(obs.split(chunk), act.split(chunk), delta.split(chunk))]
+    errors = [((model(o, a)[0] - d) ** 2).mean(-1).sum(-1)
+              for o, a, d in zip(obs.split(chunk), act.split(chunk), delta.split(chunk))]
     return torch.stack(errors).sum(0) / len(obs)
 
 
@@ -282,7 +284,8 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
 
     member_params = [p for layer in model.layers for p in (layer.weight, layer.bias)]  # each [E, ...]: member axis first
     optimizer = torch.optim.Adam(
-        [{"params": [layer.weight], "weight_decay": wd} for layer, wd in zip(model.layers, model.weight_decays(len(model.layers) - 1), strict=True)]
+        [{"params": [layer.weight], "weight_decay": wd}
+         for layer, wd in zip(model.layers, model.weight_decays(len(model.layers) - 1), strict=True)]
         + [{"params": [layer.bias for layer in model.layers] + [model.max_logvar, model.min_logvar], "weight_decay": 0.0}],
         lr=args.learning_rate,
         fused=True,  # one kernel for all parameters
@@ -323,9 +326,9 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
         soonest = args.patience - epochs_since_improvement  # epochs left if no member improves again
         latest = None if args.max_epochs is None else args.max_epochs - epoch
         print(
-            f"epoch {epoch}: train nll {train_nll:.3f}, holdout mse {mse.mean().item():.5f} (best {best_mse.mean().item():.5f}), "
-            f"no gain for {epochs_since_improvement}/{args.patience} epochs | {epoch * steps / elapsed:.0f} steps/s, "
-            f"{elapsed / epoch:.1f} s/epoch, "
+            f"epoch {epoch}: train nll {train_nll:.3f}, holdout mse {mse.mean().item():.5f} "
+            f"(best {best_mse.mean().item():.5f}), no gain for {epochs_since_improvement}/{args.patience} epochs | "
+            f"{epoch * steps / elapsed:.0f} steps/s, {elapsed / epoch:.1f} s/epoch, "
             + (f"stops in {min(soonest, latest)}-{latest} epochs, at most {latest * elapsed / epoch / 60:.1f} min left"
                if latest is not None else f"stops in >= {soonest} epochs"),
             flush=True,
@@ -360,7 +363,8 @@ def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device) ->
         checkpoint = torch.load(path, map_location=device, weights_only=True)
         config = checkpoint["config"]
     except Exception as e:
-        raise SystemExit(f"error: {path}: not a rankirl world model ({type(e).__name__}); train one with world_model.py")  # torch's text spans lines
+        raise SystemExit(f"error: {path}: not a rankirl world model ({type(e).__name__}); "
+                         "train one with world_model.py")  # torch's text spans lines
     if checkpoint["env"] != env or (config["obs_dim"], config["act_dim"]) != (obs_dim, act_dim):
         raise SystemExit(
             f"error: {path}: world model for {checkpoint['env']} (obs {config['obs_dim']}, act {config['act_dim']}), "

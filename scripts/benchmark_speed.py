@@ -111,8 +111,10 @@ if __name__ == "__main__":
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("error: --device cuda: no CUDA device here")
-    if device.type == "cuda" and args.cuda_graph_updates and args.policy_steps % args.cuda_graph_updates:  # before minutes of timing
-        raise SystemExit(f"error: --cuda-graph-updates {args.cuda_graph_updates} must divide --policy-steps {args.policy_steps}")
+    # before minutes of timing
+    if device.type == "cuda" and args.cuda_graph_updates and args.policy_steps % args.cuda_graph_updates:
+        raise SystemExit(f"error: --cuda-graph-updates {args.cuda_graph_updates} must divide "
+                         f"--policy-steps {args.policy_steps}")
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     v = load_variant("rankirl_rank")
@@ -143,11 +145,14 @@ if __name__ == "__main__":
     ensemble_ceiling = max(results["ensemble_bmm_gflops"], results.get("onednn_ensemble_gflops", 0))
 
     # SAC: FLOPs of one update, counting forward as F and a backward as 2F (1F where only input grads are needed)
-    actor, qf, qf_target = v.Actor(obs_dim, act_dim).to(device), v.TwinQ(obs_dim, act_dim).to(device), v.TwinQ(obs_dim, act_dim).to(device)
+    actor, qf, qf_target = (v.Actor(obs_dim, act_dim).to(device), v.TwinQ(obs_dim, act_dim).to(device),
+                            v.TwinQ(obs_dim, act_dim).to(device))
     log_alpha = torch.zeros(1, device=device, requires_grad=True)
-    optimizers = [torch.optim.Adam(p, lr=3e-4, fused=True) for p in (actor.parameters(), qf.parameters(), [log_alpha])]  # as the variants
+    optimizers = [torch.optim.Adam(p, lr=3e-4, fused=True)
+                  for p in (actor.parameters(), qf.parameters(), [log_alpha])]  # as the variants
     sac_args = v.Args()
-    batch = dict(observations=torch.randn(256, obs_dim, device=device), actions=torch.rand(256, act_dim, device=device) * 2 - 1,
+    batch = dict(observations=torch.randn(256, obs_dim, device=device),
+                 actions=torch.rand(256, act_dim, device=device) * 2 - 1,
                  next_observations=torch.randn(256, obs_dim, device=device), rewards=torch.randn(256, device=device),
                  dones=torch.zeros(256, device=device))
     f_actor = mlp_flops([obs_dim, hidden, hidden, hidden, 2 * act_dim], 256)
@@ -163,8 +168,10 @@ if __name__ == "__main__":
     seconds = {path: min(sac_seconds(onednn) for _ in range(args.repeats)) for path, onednn in paths.items()}
     graphs = device.type == "cuda" and args.cuda_graph_updates > 0
     if graphs:  # the same updates, K to a captured graph, on optimizers that keep their step counts on the GPU
-        optimizers = [torch.optim.Adam(p, lr=3e-4, fused=True, capturable=True) for p in (actor.parameters(), qf.parameters(), [log_alpha])]
-        graph, _ = v.capture_cuda_graph(lambda: [v.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, sac_args, -float(act_dim))
+        optimizers = [torch.optim.Adam(p, lr=3e-4, fused=True, capturable=True)
+                      for p in (actor.parameters(), qf.parameters(), [log_alpha])]
+        graph, _ = v.capture_cuda_graph(lambda: [v.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers,
+                                                              sac_args, -float(act_dim))
                                                  for _ in range(args.cuda_graph_updates)][-1])
         replays = max(1, args.sac_updates // args.cuda_graph_updates)
         seconds["graph_"] = min(timed(graph.replay, device, replays) for _ in range(args.repeats)) / args.cuda_graph_updates
@@ -192,14 +199,17 @@ if __name__ == "__main__":
         for path, (onednn, bf16) in rollout_paths.items():
             seconds[path].append(rollout_seconds(onednn, bf16))
     transitions = args.rollout_batch_size * args.rollout_length
-    per_step = elites * mlp_flops([obs_dim + act_dim, 200, 200, 200, 200, 2 * obs_dim], 1) + mlp_flops([obs_dim, hidden, hidden, hidden, 2 * act_dim], 1)
+    per_step = (elites * mlp_flops([obs_dim + act_dim, 200, 200, 200, 200, 2 * obs_dim], 1)
+                + mlp_flops([obs_dim, hidden, hidden, hidden, 2 * act_dim], 1))
     for path in rollout_paths:
         results[f"rollout_{path}transitions_per_s"] = transitions / min(seconds[path])
         results[f"rollout_{path}efficiency"] = per_step * results[f"rollout_{path}transitions_per_s"] / 1e9 / ensemble_ceiling
         if path:
-            results[f"rollout_{path}speedup"] = results[f"rollout_{path}transitions_per_s"] / results["rollout_transitions_per_s"]
+            results[f"rollout_{path}speedup"] = (results[f"rollout_{path}transitions_per_s"]
+                                                 / results["rollout_transitions_per_s"])
     results["rollout_gflops"] = per_step * results["rollout_transitions_per_s"] / 1e9
-    results["rollout_bf16_efficiency_over_bf16"] = per_step * results["rollout_bf16_transitions_per_s"] / 1e9 / results["ensemble_bf16_gflops"]
+    results["rollout_bf16_efficiency_over_bf16"] = (per_step * results["rollout_bf16_transitions_per_s"] / 1e9
+                                                    / results["ensemble_bf16_gflops"])
     # the model's SiLUs (4 hidden layers x 200 per member and transition) at their rate on one chunk, timed alone: a
     # floor of elementwise work under the rollouts that faster GEMMs (bf16 on AMX) do not lower
     silus = transitions * elites * 4 * 200
@@ -230,7 +240,8 @@ if __name__ == "__main__":
     reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=1e-4, weight_decay=1e-3, fused=True)
     rank_args = v.Args()
     buffer = v.ModelBuffer(5 * transitions, obs_dim, act_dim, device)
-    dataset = dict(observations=torch.randn(10_000, obs_dim, device=device), actions=torch.rand(10_000, act_dim, device=device) * 2 - 1,
+    dataset = dict(observations=torch.randn(10_000, obs_dim, device=device),
+                   actions=torch.rand(10_000, act_dim, device=device) * 2 - 1,
                    next_observations=torch.randn(10_000, obs_dim, device=device), terminals=torch.zeros(10_000, device=device))
     expert_sa = torch.randn(10, 200, obs_dim + act_dim, device=device)
     expert_mask = torch.ones(10, 200, dtype=torch.bool, device=device)

@@ -41,7 +41,8 @@ def read_run(run_dir: str, metric: str):
     parts = name.split("__")
     path = os.path.join(run_dir, "progress.csv")
     if len(parts) != 4 or "-" not in parts[0] or not os.path.isfile(path):
-        raise SystemExit(f"error: {run_dir}: not a rankirl run directory ({{env}}-{{dataset}}__{{variant}}__{{seed}}__{{time}} with progress.csv)")
+        raise SystemExit(f"error: {run_dir}: not a rankirl run directory "
+                         f"({{env}}-{{dataset}}__{{variant}}__{{seed}}__{{time}} with progress.csv)")
     env, dataset = parts[0].split("-", 1)
     with open(path) as f:
         rows = list(csv.DictReader(f))
@@ -96,10 +97,13 @@ if __name__ == "__main__":
     for (env, dataset, variant), seeds in sorted(finals.items()):
         per_seed = ", ".join(f"{value:.1f} (seed {seed})" for seed, value in seeds)
         over_seeds = np.array([value for _, value in seeds])
-        print(f"{env} {dataset} {variant}: final {args.metric} {per_seed}; mean {over_seeds.mean():.1f} +- {over_seeds.std():.1f}")
+        print(f"{env} {dataset} {variant}: final {args.metric} {per_seed}; "
+              f"mean {over_seeds.mean():.1f} +- {over_seeds.std():.1f}")
     if len(datasets) > 1:
         for env in envs:
             for dataset in datasets:
-                pooled = np.array([value for (e, d, _), seeds in finals.items() if (e, d) == (env, dataset) for _, value in seeds])
+                pooled = np.array([value for (e, d, _), seeds in finals.items() if (e, d) == (env, dataset)
+                                   for _, value in seeds])
                 if len(pooled):
-                    print(f"{env} {dataset} model, all variants: final {args.metric} mean {pooled.mean():.1f} +- {pooled.std():.1f} over {len(pooled)} runs")
+                    print(f"{env} {dataset} model, all variants: final {args.metric} "
+                          f"mean {pooled.mean():.1f} +- {pooled.std():.1f} over {len(pooled)} runs")
