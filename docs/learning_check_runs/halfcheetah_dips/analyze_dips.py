@@ -41,20 +41,20 @@ sys.modules["variant"] = v
 spec.loader.exec_module(v)
 
 FLIPPED = 1.5  # |torso pitch| (obs[1], rad) beyond which the cheetah is on its back
-data = v.load_dataset(os.path.join(args.data_dir, "halfcheetah_medium_replay-v2.hdf5"), "HalfCheetah-v4")
-expert = v.load_dataset(os.path.join(args.data_dir, "halfcheetah_expert-v2.hdf5"), "HalfCheetah-v4")
+datasets = {name: v.load_dataset(path, "HalfCheetah-v4") for name in ("medium_replay", "medium", "expert")
+            if os.path.exists(path := os.path.join(args.data_dir, f"halfcheetah_{name}-v2.hdf5"))}
+data, expert = datasets["medium_replay"], datasets["expert"]
 data_sa = torch.as_tensor(np.concatenate([data["observations"], data["actions"]], -1))
 data_flipped = torch.as_tensor(np.abs(data["observations"][:, 1]) > FLIPPED)
 expert_sa = torch.as_tensor(np.concatenate([expert["observations"], expert["actions"]], -1))
+seed = json.load(open(os.path.join(args.run_dir, "args.json")))["seed"]
 env = gym.make("HalfCheetah-v4")
-resets = np.array([env.reset(seed=seed)[0] for seed in range(1, 11)])  # the evaluation's start states, seeds 1-10
-for name in ("medium_replay", "medium", "expert"):
-    path = os.path.join(args.data_dir, f"halfcheetah_{name}-v2.hdf5")
-    if os.path.exists(path):
-        states = v.load_dataset(path, "HalfCheetah-v4")["observations"]
-        to_reset = np.linalg.norm(states[:, None] - resets[None], axis=-1).min(1)
-        print(f"{name}: {len(states)} states, {(np.abs(states[:, 1]) > FLIPPED).mean():.3f} on their back, "
-              f"{(to_reset < 1).mean():.4f} within 1 of a reset state, {(to_reset < 2).mean():.4f} within 2")
+resets = np.array([env.reset(seed=seed + i)[0] for i in range(10)])  # the evaluation's start states
+for name, dataset in datasets.items():
+    states = dataset["observations"]
+    to_reset = np.linalg.norm(states[:, None] - resets[None], axis=-1).min(1)
+    print(f"{name}: {len(states)} states, {(np.abs(states[:, 1]) > FLIPPED).mean():.3f} on their back, "
+          f"{(to_reset < 1).mean():.4f} within 1 of a reset state, {(to_reset < 2).mean():.4f} within 2")
 
 actor, reward_net = v.Actor(17, 6), v.RewardNet(17, 6).eval()
 rows = [r.split(",") for r in open(os.path.join(args.run_dir, "progress.csv")).read().split()[1:]]
@@ -63,12 +63,12 @@ events = EventAccumulator(args.run_dir)
 events.Reload()
 logged = {k: {e.step: e.value for e in events.Scalars(k)} for k in ("reward/expert_mean", "reward/agent_mean")}
 table = []
-for path in sorted(glob.glob(os.path.join(args.run_dir, "snap_*.pt")), key=lambda s: int(s.split("_")[-1][:-3])):
-    iteration = int(path.split("_")[-1][:-3])
+snapshots = {int(path.split("_")[-1][:-3]): path for path in glob.glob(os.path.join(args.run_dir, "snap_*.pt"))}
+for iteration, path in sorted(snapshots.items()):
     snap = torch.load(path, weights_only=True)
     actor.load_state_dict(snap["actor"])
     reward_net.load_state_dict(snap["reward_net"])
-    obs, _ = env.reset(seed=json.load(open(os.path.join(args.run_dir, "args.json")))["seed"])  # the evaluation's first
+    obs, _ = env.reset(seed=seed)  # the evaluation's first episode
     states, actions = [], []
     for _ in range(1000):
         with torch.no_grad():
