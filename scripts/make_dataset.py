@@ -311,7 +311,8 @@ def write_hdf5(path: str, data: dict, attrs: dict) -> None:
     try:
         with h5py.File(tmp, "w") as f:
             for key, value in data.items():
-                f.create_dataset(key, data=value)
+                # compressed losslessly: the shipped data/ files fit the repository's size budget
+                f.create_dataset(key, data=value, compression="gzip", compression_opts=9, shuffle=True)
             f.attrs.update(attrs)
         os.replace(tmp, path)
     except BaseException:
