@@ -66,9 +66,8 @@ class Args:
     """uncertainty U(s, a) (default per task, see TASK_DEFAULTS)"""
     penalty_coef: Optional[float] = None
     """lambda in r(s, a) - lambda * U(s, a) (default per task)"""
-    # MOPO's and Offline ML-IRL's code take U over all members, next states from the elites only; over all, U came out
-    # 5-12% larger on hopper and walker2d rollouts (as a lambda 5-12% larger would) for 7/5 of the model's compute
-    penalty_members: Literal["elites", "all"] = "elites"
+    # MOPO's and Offline ML-IRL's code take U over all members, next states from the elites only
+    penalty_members: Literal["elites", "all"] = "all"
     """ensemble members U(s, a) is taken over: the elites, which also make the next states, or all of them"""
     rollout_length: Optional[int] = None
     """model rollout horizon h (default per task)"""
@@ -102,8 +101,8 @@ class Args:
     """critic learning rate"""
     alpha_lr: float = 3e-4
     """entropy temperature learning rate"""
-    target_entropy_scale: float = 1.0
-    """SAC's entropy target is -scale * |A| (CleanRL's choice; Offline ML-IRL's code uses 0.5)"""
+    target_entropy_scale: float = 0.5
+    """SAC's entropy target is -scale * |A| (Offline ML-IRL's code: 0.5; CleanRL's: 1)"""
     # reward learning
     reward_lr: float = 1e-4
     """reward net Adam learning rate"""
@@ -341,8 +340,9 @@ class GaussianEnsemble(nn.Module):
     """mu_i(s, a), log sigma_i^2(s, a) of the state change, for i = 1..E."""
 
     def __init__(self, obs_dim: int, act_dim: int, num_members: int = 7, num_elites: int = 5, hidden_dim: int = 200,
-                 num_layers: int = 4):
+                 num_layers: int = 4, input_clip: float = 10.0):
         super().__init__()
+        self.input_clip = input_clip
         dims = [obs_dim + act_dim] + [hidden_dim] * num_layers + [2 * obs_dim]
         self.layers = nn.ModuleList(EnsembleLinear(num_members, i, o) for i, o in zip(dims[:-1], dims[1:]))
         # learned bounds on the log-variance, so that it extrapolates no further than the data allowed
@@ -354,7 +354,7 @@ class GaussianEnsemble(nn.Module):
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor):
         """obs [B, obs_dim] (same input to every member) or [E, B, obs_dim] -> mean, logvar [E, B, obs_dim]"""
-        x = (torch.cat([obs, act], -1) - self.input_mean) / self.input_std
+        x = ((torch.cat([obs, act], -1) - self.input_mean) / self.input_std).clamp(-self.input_clip, self.input_clip)
         if x.dim() == 2:
             x = x.expand(self.layers[0].weight.shape[0], *x.shape)
         for layer in self.layers[:-1]:
@@ -416,8 +416,8 @@ TERMINATION_FNS = {"hopper": hopper_done, "walker2d": walker2d_done, "halfcheeta
 # ---- the conservative MDP (eq. 2b): model steps with uncertainty U(s, a), and rollouts ----
 @torch.no_grad()
 def model_step(model: GaussianEnsemble, obs: torch.Tensor, act: torch.Tensor, penalty: str, bf16: bool = False):
-    """s' ~ a random elite per sample (as MBPO and MOPO); U(s, a) from all members the model holds (the elites, unless
-    --penalty-members all). [B, obs_dim] -> next_obs [B, obs_dim], U [B]"""
+    """s' ~ a random elite per sample (as MBPO and MOPO); U(s, a) from all members the model holds (all, unless
+    --penalty-members elites). [B, obs_dim] -> next_obs [B, obs_dim], U [B]"""
     # on CPU the forward in chunks of 2048 rows keeps the [E, rows, 200] activations in cache: 1.7x faster at 50,000
     # rows on this CPU, same numbers (a GPU takes the batch whole, in fewer launches); the noise below is still drawn
     # for the whole batch at once. bf16 runs the forward's matmuls in bfloat16 (the rest stays fp32), the statistics
@@ -434,9 +434,9 @@ def model_step(model: GaussianEnsemble, obs: torch.Tensor, act: torch.Tensor, pe
     # eq. 2b. max-std is MOPO's code: the l2 norm of sigma (for a diagonal Sigma, ||Sigma||_F would be ||sigma^2||_2)
     if penalty == "max-std":  # MOPO: max_i ||sigma_i(s, a)||_2
         uncertainty = std.norm(dim=-1).amax(0)
-    else:  # mean over state dims of the ensemble's total variance: aleatoric + across members
-        variance = ((std**2).mean(0) + samples.var(0, correction=0)).mean(-1)
-        uncertainty = variance if penalty == "ensemble-var" else variance.sqrt()
+    else:  # per state dim, the ensemble's total variance (aleatoric + across members, unbiased as Offline ML-IRL's)
+        variance = (std**2).mean(0) + samples.var(0)  # [B, obs_dim]
+        uncertainty = variance.mean(-1) if penalty == "ensemble-var" else variance.sqrt().mean(-1)
     return next_obs, uncertainty
 
 

@@ -43,8 +43,8 @@ class Args:
     dataset_path: Optional[str] = None
     """read this D4RL-format hdf5 file or Minari main_data.hdf5 instead of the D4RL file in --data-dir"""
     # world model
-    num_members: int = 7
-    """ensemble size E"""
+    num_members: Optional[int] = None
+    """ensemble size E (default per task, MODEL_DEFAULTS: 7; hopper medium-expert 12, halfcheetah medium-replay 11, walker2d 8 / 13 / 12 on medium / medium-replay / medium-expert)"""
     num_elites: int = 5
     """members with the lowest holdout MSE: they make the rollouts' next states (and, by default, U)"""
     hidden_dim: int = 200
@@ -62,6 +62,12 @@ class Args:
     """stop after this many epochs in which no member improves its holdout MSE by 1%"""
     max_epochs: Optional[int] = None
     """cap on training epochs (default: train until early stopping)"""
+    min_epochs: Optional[int] = None
+    """no early stop before this epoch; the first plateau before it lowers the learning rate once (default per task, MODEL_DEFAULTS: 350 on walker2d, else 0)"""
+    lr_drop: float = 0.3
+    """factor of that one learning-rate drop"""
+    input_clip: float = 10.0
+    """standardized inputs are clipped to +-this, so far-off states do not blow up the members"""
     onednn: bool = False
     """the ensemble's fp32 GEMMs on oneDNN instead of MKL (CPU only): faster on AMD CPUs, where MKL runs at AVX2 speed, slower on Intel ones; same math up to rounding"""
     # run
@@ -73,6 +79,27 @@ class Args:
     """tensorboard logs go to {output_dir}/{run_name}"""
     save_path: Optional[str] = None
     """checkpoint file (default {output_dir}/world_models/{env}-{dataset}.pt)"""
+
+
+# Offline ML-IRL's world models (args_yml/model_base_IRL/*.yml: num_models, min_model_epochs), (env, dataset) ->
+# (ensemble size, min epochs); pairs they do not list get 7 members and no minimum
+MODEL_DEFAULTS = {
+    ("hopper", "medium"): (7, 0), ("hopper", "medium-replay"): (7, 0), ("hopper", "medium-expert"): (12, 0),
+    ("halfcheetah", "medium"): (7, 0), ("halfcheetah", "medium-replay"): (11, 0), ("halfcheetah", "medium-expert"): (7, 0),
+    ("walker2d", "medium"): (8, 350), ("walker2d", "medium-replay"): (13, 350), ("walker2d", "medium-expert"): (12, 350),
+}
+
+
+def resolve(args: Args) -> Args:
+    """Per-task defaults filled in, flags checked: the one place before training that does either."""
+    num_members, min_epochs = MODEL_DEFAULTS.get((args.env, args.dataset), (7, 0))
+    args.num_members = num_members if args.num_members is None else args.num_members
+    args.min_epochs = min_epochs if args.min_epochs is None else args.min_epochs
+    if args.num_elites > args.num_members:
+        raise SystemExit(f"error: --num-elites {args.num_elites} is more than --num-members {args.num_members}")
+    if args.max_epochs is not None and args.min_epochs > args.max_epochs:
+        args.min_epochs = args.max_epochs  # a cap given by hand wins over the task's minimum
+    return args
 
 
 # ---- data: D4RL files (or Minari's layout), checked against the env; rewards never read ----
@@ -229,8 +256,9 @@ class GaussianEnsemble(nn.Module):
         return ([2.5e-5, 5e-5] + [7.5e-5] * num_layers)[:num_layers] + [1e-4]
 
     def __init__(self, obs_dim: int, act_dim: int, num_members: int = 7, num_elites: int = 5, hidden_dim: int = 200,
-                 num_layers: int = 4):
+                 num_layers: int = 4, input_clip: float = 10.0):
         super().__init__()
+        self.input_clip = input_clip
         dims = [obs_dim + act_dim] + [hidden_dim] * num_layers + [2 * obs_dim]
         self.layers = nn.ModuleList(EnsembleLinear(num_members, i, o) for i, o in zip(dims[:-1], dims[1:]))
         # learned bounds on the log-variance, so that it extrapolates no further than the data allowed
@@ -242,7 +270,7 @@ class GaussianEnsemble(nn.Module):
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor):
         """obs [B, obs_dim] (same input to every member) or [E, B, obs_dim] -> mean, logvar [E, B, obs_dim]"""
-        x = (torch.cat([obs, act], -1) - self.input_mean) / self.input_std
+        x = ((torch.cat([obs, act], -1) - self.input_mean) / self.input_std).clamp(-self.input_clip, self.input_clip)
         if x.dim() == 2:
             x = x.expand(self.layers[0].weight.shape[0], *x.shape)
         for layer in self.layers[:-1]:
@@ -270,7 +298,8 @@ def holdout_mse(model: GaussianEnsemble, obs, act, delta, chunk: int = 16384) ->
 
 
 def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, writer: Optional[SummaryWriter] = None) -> dict:
-    """Train until no member improves its holdout MSE by 1% for `patience` epochs; keep each member's best weights."""
+    """Train until no member improves its holdout MSE by 1% for `patience` epochs (not before `min_epochs`: the first
+    such plateau before it lowers the learning rate once, as Offline ML-IRL); keep each member's best weights."""
     obs = torch.as_tensor(data["observations"], device=device)
     act = torch.as_tensor(data["actions"], device=device)
     delta = torch.as_tensor(data["next_observations"], device=device) - obs
@@ -294,7 +323,8 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
     bootstrap = train[torch.randint(len(train), (num_members, len(train)), device=device)]  # [E, N_train] row indices
     best_mse = holdout_mse(model, obs[holdout], act[holdout], delta[holdout])
     best_weights = [p.detach().clone() for p in member_params]
-    epochs_since_improvement, epoch, history = 0, 0, []
+    epochs_since_improvement, epoch, history, lr_dropped = 0, 0, [], False
+    min_epochs = args.min_epochs or 0
     start = time.time()
     while args.max_epochs is None or epoch < args.max_epochs:
         epoch += 1
@@ -323,7 +353,7 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
             writer.add_scalar("losses/holdout_mse", mse.mean().item(), epoch)
             writer.add_scalar("losses/best_holdout_mse", best_mse.mean().item(), epoch)
             writer.add_scalar("charts/steps_per_s", epoch * steps / elapsed, epoch)
-        soonest = args.patience - epochs_since_improvement  # epochs left if no member improves again
+        soonest = max(args.patience - epochs_since_improvement, min_epochs - epoch)  # if no member improves again
         latest = None if args.max_epochs is None else args.max_epochs - epoch
         print(
             f"epoch {epoch}: train nll {train_nll:.3f}, holdout mse {mse.mean().item():.5f} "
@@ -334,7 +364,14 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
             flush=True,
         )
         if epochs_since_improvement >= args.patience:
-            break
+            if epoch >= min_epochs:
+                break
+            if not lr_dropped:  # a plateau too early: fine-tune at a lower rate instead
+                for group in optimizer.param_groups:
+                    group["lr"] *= args.lr_drop
+                lr_dropped, epochs_since_improvement = True, 0
+                print(f"epoch {epoch}: no gain for {args.patience} epochs before --min-epochs {min_epochs}: "
+                      f"learning rate x{args.lr_drop}", flush=True)
     with torch.no_grad():
         for p, best in zip(member_params, best_weights):
             p.copy_(best)
@@ -376,9 +413,7 @@ def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device) ->
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    if args.num_elites > args.num_members:
-        raise SystemExit(f"error: --num-elites {args.num_elites} is more than --num-members {args.num_members}")
+    args = resolve(tyro.cli(Args))
     save_path = args.save_path or os.path.join(args.output_dir, "world_models", f"{args.env}-{args.dataset}.pt")
     run_name = f"world_model__{args.env}-{args.dataset}__{args.seed}__{int(time.time())}"
     writer = SummaryWriter(os.path.join(args.output_dir, run_name))
@@ -399,7 +434,7 @@ if __name__ == "__main__":
     print(f"{dataset_path}: {len(data['observations'])} transitions, obs {obs_dim}, act {act_dim}")
 
     config = dict(obs_dim=obs_dim, act_dim=act_dim, num_members=args.num_members, num_elites=args.num_elites,
-                  hidden_dim=args.hidden_dim, num_layers=args.num_layers)
+                  hidden_dim=args.hidden_dim, num_layers=args.num_layers, input_clip=args.input_clip)
     model = GaussianEnsemble(**config).to(device)
     start = time.time()
     result = fit_world_model(model, data, args, device, writer)

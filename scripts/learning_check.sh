@@ -71,6 +71,8 @@ $PYTHON - "$OUT" "$ENV" <<'EOF'
 import csv, glob, json, os, sys
 import h5py
 import numpy as np
+sys.path.insert(0, "scripts")
+from plot_results import stability
 out, env = sys.argv[1], sys.argv[2]
 times = {}
 for stage in ("collect", "world_model"):
@@ -96,8 +98,10 @@ for variant, (run_dir, rows) in runs.items():
     # and the mean of the evaluations after the run's midpoint, which one swing at the end moves less
     second_half = float(np.mean([ret for r, ret in zip(rows, returns) if int(r["iteration"]) > int(rows[-1]["iteration"]) / 2]))
     score = lambda ret: 100 * (ret - random_return) / (expert_return - random_return)  # noqa: E731
+    swing, dips = stability([int(r["iteration"]) for r in rows], [score(ret) for ret in returns])
     summary["variants"][variant] = dict(final_return=final, final_score=score(final), second_half_return=second_half,
-                                        second_half_score=score(second_half), run_dir=run_dir)
+                                        second_half_score=score(second_half), swing=swing if np.isfinite(swing) else None,
+                                        dips=dips, run_dir=run_dir)  # no swing from a single late evaluation
 with open(os.path.join(out, "summary.json.tmp"), "w") as f:
     json.dump(summary, f, indent=2)
 os.replace(os.path.join(out, "summary.json.tmp"), os.path.join(out, "summary.json"))

@@ -7,8 +7,9 @@ panel per env compares the variants (the paper's figure 2); when the runs cover 
 models trained on medium-replay and on medium-expert), a second row of panels compares the datasets (the paper's
 figure 1: more coverage, better policies), each dataset's curve the mean over all its runs, every variant and
 seed. `--metric eval_return` plots raw returns instead, `--metric episode_length` the evaluation episodes' mean length.
-It also prints each run's final value (the mean of its last three evaluations: single evaluations swing) and
-their mean +- std over seeds per env, dataset and variant.
+It also prints each run's final value (the mean of its last three evaluations: single evaluations swing), its
+stability in the run's second half (`swing`, `dips`: see `stability`), and their mean +- std over seeds per env,
+dataset and variant.
 """
 
 import csv
@@ -52,6 +53,18 @@ def read_run(run_dir: str, metric: str):
     return env, dataset, parts[1], iterations, values, parts[2]
 
 
+DIP_POINTS = 30  # an evaluation this far below its half's median counts as a dip
+
+
+def stability(iterations, values) -> tuple:
+    """(swing, dips) over the evaluations after the run's midpoint: swing is the mean absolute change between
+    consecutive evaluations there, dips the number of evaluations more than DIP_POINTS below their median."""
+    late = np.asarray(values, dtype=float)[np.asarray(iterations) > np.max(iterations) / 2]
+    swing = float(np.abs(np.diff(late)).mean()) if len(late) > 1 else float("nan")
+    dips = int((late < np.median(late) - DIP_POINTS).sum()) if len(late) else 0
+    return swing, dips
+
+
 def mean_std(curves):
     """Mean and std over seeds, at the iterations every seed evaluated."""
     common = sorted(set.intersection(*(set(it.tolist()) for it, _ in curves)))
@@ -91,14 +104,17 @@ if __name__ == "__main__":
     fig.savefig(args.out + ".tmp.png", dpi=120)
     os.replace(args.out + ".tmp.png", args.out)
     print(f"wrote {args.out} from {len(runs)} runs")
-    finals = defaultdict(list)
-    for env, dataset, variant, _, values, seed in runs:
+    finals, stabilities = defaultdict(list), defaultdict(list)
+    for env, dataset, variant, iterations, values, seed in runs:
         finals[env, dataset, variant].append((seed, values[-3:].mean()))
+        stabilities[env, dataset, variant].append(stability(iterations, values))
     for (env, dataset, variant), seeds in sorted(finals.items()):
         per_seed = ", ".join(f"{value:.1f} (seed {seed})" for seed, value in seeds)
         over_seeds = np.array([value for _, value in seeds])
+        swings, dips = np.array(stabilities[env, dataset, variant]).T
         print(f"{env} {dataset} {variant}: final {args.metric} {per_seed}; "
-              f"mean {over_seeds.mean():.1f} +- {over_seeds.std():.1f}")
+              f"mean {over_seeds.mean():.1f} +- {over_seeds.std():.1f}; second half: swing {np.mean(swings):.1f}, "
+              f"dips {', '.join(str(int(d)) for d in dips)}")
     if len(datasets) > 1:
         for env in envs:
             for dataset in datasets:

@@ -39,6 +39,16 @@ def test_mean_std_averages_runs_over_their_common_iterations():
     np.testing.assert_allclose(std, [1.0, 1.0])
 
 
+def test_stability_of_the_second_half():
+    plot = load_script("scripts/plot_results")
+    iterations = np.arange(5, 85, 5)  # 16 evaluations, midpoint 40: the last 8 count
+    values = [0, -50, 90, 20, 0, 70, 10, 40] + [50, 60, 50, 60, 10, 60, 50, 60]
+    swing, dips = plot.stability(iterations, values)
+    assert swing == pytest.approx((5 * 10 + 2 * 50) / 7)  # the first half's larger jumps do not count
+    assert dips == 1  # 10 is more than 30 under the median 55; 50 is not
+    assert plot.stability(iterations, [80] * 16) == (0.0, 0)
+
+
 def test_plot_results_draws_a_png(tmp_path):
     runs = [fake_run(tmp_path, "hopper", dataset, variant, seed, np.linspace(0, 50 + seed, 6))
             for dataset in ("medium-replay", "medium-expert") for variant in ("rankirl_ml", "rankirl_rank") for seed in (1, 2)]
@@ -49,7 +59,9 @@ def test_plot_results_draws_a_png(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
     assert os.listdir(out.parent) == ["curves.png"]
     # the final value is the mean of the last three evaluations, here 40.8 and 41.6
-    assert "hopper medium-replay rankirl_rank: final normalized_score 40.8 (seed 1), 41.6 (seed 2); mean 41.2 +- 0.4" in result.stdout
+    # and the second half's swing the mean step of the last three, 10.2 and 10.4
+    assert ("hopper medium-replay rankirl_rank: final normalized_score 40.8 (seed 1), 41.6 (seed 2); mean 41.2 +- 0.4; "
+            "second half: swing 10.3, dips 0, 0") in result.stdout
     # the coverage panel pools each dataset's runs: four per dataset here, finals 40.8 and 41.6 twice
     assert "hopper medium-expert model, all variants: final normalized_score mean 41.2 +- 0.4 over 4 runs" in result.stdout
     bad = subprocess.run([sys.executable, "scripts/plot_results.py", str(tmp_path), "--out", str(out)], cwd=ROOT,
@@ -105,6 +117,12 @@ def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
         rows = list(csv.DictReader(f))
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
     assert again["variants"]["rank"]["second_half_return"] == pytest.approx(np.mean([float(r["eval_return"]) for r in rows[1:]]))  # after 1.5
+    # stability over the evaluations after 1.5: swing the mean absolute change, dips those 30 points under the median
+    scores = [100 * (float(r["eval_return"]) - again["random_return"]) / (again["expert_return"] - again["random_return"])
+              for r in rows[1:]]
+    assert again["variants"]["rank"]["swing"] == pytest.approx(abs(scores[1] - scores[0]))
+    assert again["variants"]["rank"]["dips"] == sum(s < np.median(scores) - 30 for s in scores)
+    assert summary["variants"]["ml"]["swing"] is None  # one evaluation after the midpoint: no change to measure
     assert again["variants"]["ml"] == summary["variants"]["ml"]  # finished: not run again
     assert (tmp_path / "times" / "collect").read_text() == collect_seconds
 

@@ -51,23 +51,28 @@ def test_penalties_on_a_hand_made_ensemble(variant):
     model = FixedEnsemble(torch.zeros(2, 2), 2 * std.log())
     _, u = variant.model_step(model, obs, act, "max-std")
     torch.testing.assert_close(u, torch.full((4,), 5.0))  # max(||(1, 1)||, ||(3, 4)||)
-    # tiny sigmas, means 0 and 4 apart in each dim: the spread across members is the variance, 4 per dim, its root 2
+    # tiny sigmas, means 0 and 4 apart in each dim: the unbiased spread across members is 8 per dim (Offline ML-IRL's
+    # torch.var), its root 2.83
     model = FixedEnsemble(torch.tensor([[0.0, 0.0], [4.0, 4.0]]), torch.full((2, 2), -40.0))
     next_obs, u = variant.model_step(model, obs, act, "ensemble-var")
-    torch.testing.assert_close(u, torch.full((4,), 4.0))
-    torch.testing.assert_close(variant.model_step(model, obs, act, "ensemble-std")[1], torch.full((4,), 2.0))
+    torch.testing.assert_close(u, torch.full((4,), 8.0))
+    torch.testing.assert_close(variant.model_step(model, obs, act, "ensemble-std")[1], torch.full((4,), 8.0**0.5))
     # each next state is one member's sample
     assert ((next_obs.abs() < 1e-6).all(-1) | ((next_obs - 4).abs() < 1e-6).all(-1)).all()
-    # aleatoric part: sigma^2 = 4 in every member and no spread -> var 4, std 2
+    # ensemble-std is the mean over dims of each dim's std, not the root of ensemble-var: spreads 8 and 0 give 1.41, not 2
+    model = FixedEnsemble(torch.tensor([[0.0, 0.0], [4.0, 0.0]]), torch.full((2, 2), -40.0))
+    torch.testing.assert_close(variant.model_step(model, obs, act, "ensemble-var")[1], torch.full((4,), 4.0))
+    torch.testing.assert_close(variant.model_step(model, obs, act, "ensemble-std")[1], torch.full((4,), 8.0**0.5 / 2))
+    # aleatoric part: sigma^2 = 4 in every member and no spread -> var 4, plus the draws' unbiased spread, E = 4
     model = FixedEnsemble(torch.zeros(3, 2), torch.full((3, 2), np.log(4.0)))
     torch.manual_seed(0)
     u = variant.model_step(model, torch.zeros(20000, 2), torch.zeros(20000, 1), "ensemble-var")[1]
-    assert abs(u.mean().item() - (4 + 4 * 2 / 3)) < 0.1  # plus the members' sample spread: E[var of 3 draws] = 2/3 sigma^2
-    # the aleatoric part is the members' mean sigma^2: 1 and 9 average 5, plus the two draws' spread, E = (1 + 9) / 4
+    assert abs(u.mean().item() - 8.0) < 0.15
+    # the aleatoric part is the members' mean sigma^2: 1 and 9 average 5, plus the two draws' spread, E = (1 + 9) / 2
     model = FixedEnsemble(torch.zeros(2, 2), torch.tensor([[0.0, 0.0], [np.log(9.0)] * 2]))
     torch.manual_seed(0)
     u = variant.model_step(model, torch.zeros(20000, 2), torch.zeros(20000, 1), "ensemble-var")[1]
-    assert abs(u.mean().item() - 7.5) < 0.15
+    assert abs(u.mean().item() - 10.0) < 0.2
 
 
 def test_next_states_come_from_the_elites_and_u_from_every_member_held(variant):
@@ -502,7 +507,7 @@ def read_progress(run_root):
 def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_file, hopper_expert_file, world_model_file):
     out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
                      "--world-model-path", world_model_file, "--leader", leader, "--output-dir", str(tmp_path), *SMOKE,
-                     *(["--expert-start-ratio", "0.5", "--penalty-members", "all"] if leader == "ral" else ["--onednn"]))  # RAL's runs also branch from expert states
+                     *(["--expert-start-ratio", "0.5", "--penalty-members", "elites"] if leader == "ral" else ["--onednn"]))  # RAL's runs also branch from expert states
     assert out.returncode == 0, out.stderr[-3000:]
     run_dir, rows = read_progress(tmp_path)
     assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["sac_updates"]) == 20
@@ -511,7 +516,7 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
     with open(os.path.join(run_dir, "args.json")) as f:
         saved = json.load(f)
-    assert saved["onednn"] == (leader == "pal") and saved["penalty_members"] == ("all" if leader == "ral" else "elites")
+    assert saved["onednn"] == (leader == "pal") and saved["penalty_members"] == ("elites" if leader == "ral" else "all")
     assert saved["leader"] == leader and saved["expert_start_ratio"] == (0.5 if leader == "ral" else 0.0) and saved["rollout_length"] == 43 and saved["penalty"] == "max-std"  # task defaults resolved
     assert saved["reward_steps"] == ({"rankirl_ml": 10}.get(variant.__name__, 50) if leader == "pal" else 5)  # the loss's schedule
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)

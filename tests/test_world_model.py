@@ -182,7 +182,7 @@ def test_truncated_download_is_an_error_and_leaves_no_file(tmp_path, truncating_
 
 # ---- the model ----
 def test_shapes_and_log_variance_bounds():
-    model = wm.GaussianEnsemble(11, 3, num_members=7, num_elites=5)
+    model = wm.GaussianEnsemble(11, 3, num_members=7, num_elites=5, input_clip=float("inf"))
     with torch.no_grad():
         model.max_logvar.fill_(0.3)
         model.min_logvar.fill_(-4.0)
@@ -194,6 +194,19 @@ def test_shapes_and_log_variance_bounds():
     assert (logvar <= upper).all() and (logvar >= -4.0).all() and upper < 0.32
     assert logvar.max() > 0.29 and logvar.min() < -3.99  # both bounds are reached out there
     assert model(obs.expand(7, 64, 11), act.expand(7, 64, 3))[0].shape == (7, 64, 11)
+
+
+def test_standardized_inputs_are_clipped():
+    model = wm.GaussianEnsemble(11, 3, num_members=2, hidden_dim=16, input_clip=10.0)
+    with torch.no_grad():
+        model.input_mean.copy_(torch.linspace(-1, 1, 14))
+        model.input_std.copy_(torch.linspace(0.5, 2, 14))
+    x = torch.randn(8, 14)
+    far = model.input_mean + 1000 * model.input_std * x.sign()  # 1000 stds out on each side
+    edge = model.input_mean + 10 * model.input_std * x.sign()
+    assert torch.allclose(model(far[:, :11], far[:, 11:])[0], model(edge[:, :11], edge[:, 11:])[0], atol=1e-5)
+    inside = model.input_mean + 3 * model.input_std * x.sign()
+    assert not torch.allclose(model(inside[:, :11], inside[:, 11:])[0], model(edge[:, :11], edge[:, 11:])[0])
 
 
 def test_weights_are_vectorized():
@@ -476,3 +489,36 @@ def test_find_dataset_uses_a_file_already_in_the_data_dir(tmp_path, hopper_file,
     monkeypatch.setattr(wm, "download", no_download)
     assert wm.find_dataset("hopper", "medium-replay", str(tmp_path), None) == str(tmp_path / name)
     assert wm.find_dataset("hopper", "expert", str(tmp_path), "given.hdf5") == "given.hdf5"  # --dataset-path: taken as it is
+
+
+def test_min_epochs_hold_off_the_stop_and_lower_the_learning_rate_once(monkeypatch, hopper_file, capsys):
+    data = first_rows(hopper_file, 600)
+    monkeypatch.setattr(wm, "holdout_mse", lambda model, obs, act, delta, chunk=16384: torch.ones(3))  # never a gain
+    made = []
+
+    class RecordedAdam(torch.optim.Adam):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(wm.torch.optim, "Adam", RecordedAdam)
+    result = wm.fit_world_model(wm.GaussianEnsemble(11, 3, num_members=3, num_elites=2, hidden_dim=16), data,
+                                fit_args(max_epochs=50, patience=2, min_epochs=7, learning_rate=1e-3), "cpu")
+    # plateau at 2: lr x0.3 and the count starts again; plateau at 4 is still too early; 7 is the first allowed stop
+    assert result["epochs"] == 7
+    assert [group["lr"] for group in made[0].param_groups] == pytest.approx([3e-4] * len(made[0].param_groups))
+    assert capsys.readouterr().out.count("learning rate x0.3") == 1
+
+
+@pytest.mark.parametrize("flags, expected", [
+    (dict(env="hopper", dataset="medium-replay"), (7, 0)),
+    (dict(env="hopper", dataset="medium-expert"), (12, 0)),
+    (dict(env="halfcheetah", dataset="medium-replay"), (11, 0)),
+    (dict(env="walker2d", dataset="medium-replay"), (13, 350)),
+    (dict(env="walker2d", dataset="random"), (7, 0)),  # a pair the reference does not list
+    (dict(env="walker2d", dataset="medium", num_members=9, min_epochs=20), (9, 20)),  # flags win
+    (dict(env="walker2d", dataset="medium", max_epochs=100), (8, 100)),  # a cap by hand wins over the minimum
+])
+def test_per_task_world_model_defaults(flags, expected):
+    args = wm.resolve(wm.Args(**flags))
+    assert (args.num_members, args.min_epochs) == expected
