@@ -21,26 +21,19 @@ INLINE_LINK = re.compile(r"!?\[(?:[^\[\]]|\[[^\[\]]*\])*\]\(\s*<?([^()\s<>]+)>?(
 REFERENCE_DEFINITION = re.compile(r"^ {0,3}\[[^\]]+\]:\s*<?(\S+?)>?(?:\s+.*)?$")
 
 
-def prose_lines(text: str):
-    """(line number, line) outside fenced code blocks, inline code spans blanked out."""
+def prose_lines(text: str, blank_code: bool = True):
+    """(line number, line) outside fenced code blocks, with inline code spans blanked out unless blank_code is False."""
     in_fence = False
     for number, line in enumerate(text.splitlines(), 1):
         if FENCE.match(line):
             in_fence = not in_fence
-            continue
-        if not in_fence:
-            yield number, re.sub(r"`[^`]*`", lambda m: " " * len(m.group()), line)
+        elif not in_fence:
+            yield number, re.sub(r"`[^`]*`", lambda m: " " * len(m.group()), line) if blank_code else line
 
 
 def headings(text: str) -> list:
     """The headings' texts (ATX style, outside fenced code blocks), in order, inline code kept."""
-    in_fence, found = False, []
-    for line in text.splitlines():
-        if FENCE.match(line):
-            in_fence = not in_fence
-        elif not in_fence and (m := HEADING.match(line)):
-            found.append(m.group(2))
-    return found
+    return [m.group(2) for _, line in prose_lines(text, blank_code=False) if (m := HEADING.match(line))]
 
 
 def github_slug(heading: str) -> str:
