@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The CPU learning check: collect D4RL-format data by online SAC, train the world model, run the three variants
-# with the same seed, and write OUTDIR/summary.json with scores against the collected random and expert policies.
+# The CPU learning check: train the world model on the shipped data (data/, see data/README.md), run the three
+# variants with the same seed, and write OUTDIR/summary.json with scores against the collected random and expert
+# policies. COLLECT=1 first collects new D4RL-format data by online SAC into OUTDIR/data and uses that instead.
 #
 #   bash scripts/learning_check.sh OUTDIR
 #
@@ -11,7 +12,9 @@
 # wall seconds of collection and world model add up in OUTDIR/times/ and each variant's in its progress.csv (kept
 # across resumes), so `minutes` counts the work of earlier invocations too.
 set -euo pipefail
-OUT=${1:?usage: scripts/learning_check.sh OUTDIR}
+OUT=$(realpath -m "${1:?usage: scripts/learning_check.sh OUTDIR}")
+DATA_DIR=$(realpath -m "${DATA_DIR:-$(dirname "$0")/../data}")
+COLLECT=${COLLECT:-0}
 ENV=${ENV:-halfcheetah}
 ENV_ID=${ENV_ID:-HalfCheetah-v4}
 SEED=${SEED:-1}
@@ -33,14 +36,21 @@ timed() {  # timed NAME COMMAND...: run it and record its wall seconds in $OUT/t
   echo $(( $(cat "$OUT/times/$name" 2>/dev/null || echo 0) + $(date +%s) - start )) > "$OUT/times/$name"
 }
 
-echo "== collecting $ENV_ID data ($SAC_STEPS online SAC steps)"
-[ -f "$OUT/data/${ENV}_expert-v2.hdf5" ] || timed collect $PYTHON scripts/make_dataset.py --env-id "$ENV_ID" --total-steps "$SAC_STEPS" \
-  --seed "$SEED" --data-dir "$OUT/data" $COLLECT_FLAGS > "$OUT/collect.log"
-[ ! -f "$OUT/collect.log" ] || tail -n 5 "$OUT/collect.log"  # no log: the data was made outside this script
+if [ "$COLLECT" = 1 ]; then
+  DATA_DIR=$OUT/data
+  echo "== collecting $ENV_ID data ($SAC_STEPS online SAC steps)"
+  [ -f "$DATA_DIR/${ENV}_expert-v2.hdf5" ] || timed collect $PYTHON scripts/make_dataset.py --env-id "$ENV_ID" \
+    --total-steps "$SAC_STEPS" --seed "$SEED" --data-dir "$DATA_DIR" $COLLECT_FLAGS > "$OUT/collect.log"
+  [ ! -f "$OUT/collect.log" ] || tail -n 5 "$OUT/collect.log"  # no log: the data was made outside this script
+fi
+for name in medium_replay expert; do
+  [ -f "$DATA_DIR/${ENV}_$name-v2.hdf5" ] \
+    || { echo "error: $DATA_DIR/${ENV}_$name-v2.hdf5: no such file; set DATA_DIR, or COLLECT=1 to collect it" >&2; exit 1; }
+done
 
 echo "== world model on $ENV medium-replay"
 [ -f "$OUT/runs/world_models/$ENV-medium-replay.pt" ] || timed world_model $PYTHON world_model.py --env "$ENV" --dataset medium-replay \
-  --data-dir "$OUT/data" --seed "$SEED" --no-cuda --output-dir "$OUT/runs" $WORLD_MODEL_FLAGS > "$OUT/world_model.log"
+  --data-dir "$DATA_DIR" --seed "$SEED" --no-cuda --output-dir "$OUT/runs" $WORLD_MODEL_FLAGS > "$OUT/world_model.log"
 [ ! -f "$OUT/world_model.log" ] || tail -n 1 "$OUT/world_model.log"
 
 run_variant() {  # a variant whose log already ends in its final score is not run again; a stopped one resumes
@@ -49,7 +59,7 @@ run_variant() {  # a variant whose log already ends in its final score is not ru
   run_dir=$(ls -d "$OUT/runs/$ENV-medium-replay__rankirl_$1__"* 2>/dev/null | tail -n 1 || true)
   [ -n "$run_dir" ] && [ -f "$run_dir/checkpoint.pt" ] && resume=(--resume "$run_dir")
   # exec: the background job's PID is then python's own, so that a kill below reaches the variant, not a subshell
-  exec $PYTHON "rankirl_$1.py" --env "$ENV" --dataset medium-replay --data-dir "$OUT/data" --output-dir "$OUT/runs" --seed "$SEED" \
+  exec $PYTHON "rankirl_$1.py" --env "$ENV" --dataset medium-replay --data-dir "$DATA_DIR" --output-dir "$OUT/runs" --seed "$SEED" \
     --iterations "$ITERATIONS" --no-cuda $VARIANT_FLAGS "${resume[@]}" >> "$OUT/$1.log" 2>&1
 }
 echo "== variants: $ITERATIONS iterations each, all three at once"
@@ -67,13 +77,13 @@ for v in rank ml ml_rank; do  # a variant stopped by a signal exits 0 but has no
     || { echo "error: rankirl_$v.py stopped before its last iteration; rerun this script to resume it" >&2; exit 1; }
 done
 
-$PYTHON - "$OUT" "$ENV" <<'EOF'
+$PYTHON - "$OUT" "$ENV" "$DATA_DIR" <<'EOF'
 import csv, glob, json, os, sys
 import h5py
 import numpy as np
 sys.path.insert(0, "scripts")
 from plot_results import stability
-out, env = sys.argv[1], sys.argv[2]
+out, env, data_dir = sys.argv[1:4]
 times = {}
 for stage in ("collect", "world_model"):
     path = os.path.join(out, "times", stage)
@@ -87,7 +97,7 @@ for variant in ("ml", "rank", "ml_rank"):
 stage_minutes = dict(collect=times["collect"], world_model=times["world_model"],
                      variants=max(float(rows[-1]["wall_time_s"]) / 60 for _, rows in runs.values()))
 minutes = sum(stage_minutes.values()) if None not in stage_minutes.values() else None
-with h5py.File(os.path.join(out, "data", f"{env}_medium_replay-v2.hdf5"), "r") as f:
+with h5py.File(os.path.join(data_dir, f"{env}_medium_replay-v2.hdf5"), "r") as f:
     random_return, expert_return = float(f.attrs["random_return"]), float(f.attrs["expert_return"])
     medium_replay_return = float(f.attrs["data_return"])
 summary = dict(env=env, minutes=minutes, stage_minutes=stage_minutes, random_return=random_return, expert_return=expert_return,

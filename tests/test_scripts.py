@@ -75,7 +75,8 @@ def test_plot_results_draws_a_png(tmp_path):
 
 
 def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
-    env = {**ONE_THREAD, "PYTHON": sys.executable, "ENV": "hopper", "ENV_ID": "Hopper-v4", "SAC_STEPS": "1500", "ITERATIONS": "2",
+    env = {**ONE_THREAD, "PYTHON": sys.executable, "ENV": "hopper", "ENV_ID": "Hopper-v4", "COLLECT": "1", "SAC_STEPS": "1500",
+           "ITERATIONS": "2",
            "COLLECT_FLAGS": "--learning-starts 500 --snapshot-every 500 --snapshot-eval-episodes 1 --random-size 600 "
                             "--medium-size 600 --expert-size 2500",
            "WORLD_MODEL_FLAGS": "--max-epochs 1",
@@ -142,9 +143,16 @@ def test_learning_check_fails_loudly_when_a_variant_fails(tmp_path):
     # data and world model "made outside the script" (empty files it never opens: the variants stop at their flags)
     (tmp_path / "data").mkdir()
     (tmp_path / "data" / "hopper_expert-v2.hdf5").touch()
+    env = {**ONE_THREAD, "PYTHON": sys.executable, "ENV": "hopper", "ENV_ID": "Hopper-v4", "VARIANT_FLAGS": "--rollout-length 0",
+           "DATA_DIR": str(tmp_path / "data")}
+    # data that is not there: one line naming the file and what to do, before any stage runs
+    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                            timeout=60, env=env)
+    assert result.returncode == 1 and result.stderr.strip().splitlines()[-1] == (
+        f"error: {tmp_path}/data/hopper_medium_replay-v2.hdf5: no such file; set DATA_DIR, or COLLECT=1 to collect it")
+    (tmp_path / "data" / "hopper_medium_replay-v2.hdf5").touch()
     (tmp_path / "runs" / "world_models").mkdir(parents=True)
     (tmp_path / "runs" / "world_models" / "hopper-medium-replay.pt").touch()
-    env = {**ONE_THREAD, "PYTHON": sys.executable, "ENV": "hopper", "ENV_ID": "Hopper-v4", "VARIANT_FLAGS": "--rollout-length 0"}
     result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
                             timeout=300, env=env)
     assert result.returncode == 1 and "error: a variant failed" in result.stderr, (result.stdout[-2000:], result.stderr[-2000:])
