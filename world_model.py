@@ -46,7 +46,7 @@ class Args:
     num_members: Optional[int] = None
     """ensemble size E (default per task, MODEL_DEFAULTS: 7; hopper medium-expert 12, halfcheetah medium-replay 11, walker2d 8 / 13 / 12 on medium / medium-replay / medium-expert)"""
     num_elites: int = 5
-    """members with the lowest holdout MSE: they make the rollouts' next states (and, by default, U)"""
+    """members with the lowest holdout MSE: they make the rollouts' next states"""
     hidden_dim: int = 200
     """width of each hidden layer"""
     num_layers: int = 4

@@ -25,6 +25,11 @@ How the policies are picked (the hdf5 attrs record the numbers):
   medium-replay records the medium policy's step and return, medium-expert the expert's.
 * Datasets are rolled out with stochastic actions sampled from the SAC policy, as D4RL did.
 
+Long collections resume: at every snapshot the whole training state (networks, optimizers, replay buffer,
+snapshots, every RNG and the simulator's full state) goes to {data_dir}/{env}_collection.ckpt; a run stopped at any
+point and started again with the same flags continues from the last snapshot and writes the same files as an
+unbroken run. The file is removed once the datasets are written.
+
 Run:
     python scripts/make_dataset.py --env-id Hopper-v4
 """
@@ -36,6 +41,7 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 import h5py
+import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
@@ -82,13 +88,22 @@ class Args:
     """learning rate of the actor and of the entropy temperature"""
     q_lr: float = 1e-3
     """learning rate of the critics"""
+    resume: bool = True
+    """continue from the checkpoint a stopped collection with the same flags left in --data-dir"""
+
+
+RUN_IDENTITY_EXCLUDED = ("data_dir", "cuda", "threads", "resume")  # flags that may differ on resume
+
+
+def d4rl_env_name(env_id: str) -> str:
+    """e.g. "Hopper-v4" -> "hopper"."""
+    base = env_id.split("/")[-1].rsplit("-v", 1)[0]
+    return D4RL_NAMES.get(base, base.lower())
 
 
 def d4rl_filename(env_id: str, dataset: str) -> str:
     """D4RL's file name, e.g. ("Hopper-v4", "medium-replay") -> "hopper_medium_replay-v2.hdf5"."""
-    base = env_id.split("/")[-1].rsplit("-v", 1)[0]
-    name = D4RL_NAMES.get(base, base.lower())
-    return f"{name}_{dataset.replace('-', '_')}-v2.hdf5"
+    return f"{d4rl_env_name(env_id)}_{dataset.replace('-', '_')}-v2.hdf5"
 
 
 def check_args(args: Args) -> None:
@@ -256,6 +271,29 @@ def pick_snapshots(steps: np.ndarray, returns: np.ndarray, learning_starts: int)
     return e, m, None
 
 
+def env_state(env: gym.Env) -> dict:
+    """Everything the next env.step depends on: the simulator's full state, the time limit's count, the RNGs."""
+    model, data = env.unwrapped.model, env.unwrapped.data
+    physics = np.empty(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_INTEGRATION))
+    mujoco.mj_getState(model, data, physics, mujoco.mjtState.mjSTATE_INTEGRATION)
+    return dict(physics=physics, elapsed_steps=env.get_wrapper_attr("_elapsed_steps"),
+                np_random=env.unwrapped.np_random.bit_generator.state,
+                action_space=env.action_space.np_random.bit_generator.state)
+
+
+def restore_env_state(env: gym.Env, state: dict) -> None:
+    env.reset()  # the wrappers ask for a reset before any step; everything it drew is overwritten below
+    mujoco.mj_setState(env.unwrapped.model, env.unwrapped.data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+    env.set_wrapper_attr("_elapsed_steps", state["elapsed_steps"])
+    env.unwrapped.np_random.bit_generator.state = state["np_random"]
+    env.action_space.np_random.bit_generator.state = state["action_space"]
+
+
+def save_collection(path: str, state: dict) -> None:
+    torch.save(state, path + ".tmp")  # a stop while writing leaves the previous checkpoint whole
+    os.replace(path + ".tmp", path)
+
+
 def actor_policy(actor: Actor, device: torch.device, deterministic: bool):
     def policy(obs):
         with torch.no_grad():
@@ -353,7 +391,30 @@ if __name__ == "__main__":
     explore = actor_policy(actor, device, deterministic=False)
     obs, _ = env.reset(seed=args.seed)
     start_time = last_time = time.time()
-    for step in range(1, args.total_steps + 1):
+    identity = {k: v for k, v in vars(args).items() if k not in RUN_IDENTITY_EXCLUDED}
+    checkpoint_path = os.path.join(data_dir, f"{d4rl_env_name(args.env_id)}_collection.ckpt")
+    first_step, networks = 1, dict(actor=actor, qf=qf, qf_target=qf_target, q_opt=q_opt, actor_opt=actor_opt,
+                                   alpha_opt=alpha_opt)
+    if args.resume and os.path.exists(checkpoint_path):
+        state = torch.load(checkpoint_path, weights_only=False)
+        if state["identity"] != identity:
+            changed = sorted(k for k in identity if state["identity"].get(k) != identity[k])
+            raise SystemExit(f"error: {checkpoint_path}: a stopped collection with other flags ({', '.join(changed)}); "
+                             "pass the same flags, --no-resume, or delete the file")
+        for name, module in networks.items():
+            module.load_state_dict(state[name])
+        with torch.no_grad():
+            log_alpha.copy_(state["log_alpha"])
+        for k, v in state["buffer"].items():
+            buffer.data[k][: len(v)] = v
+        buffer.size, snapshots, obs, first_step = len(state["buffer"]["rewards"]), state["snapshots"], state["obs"], state["step"] + 1
+        restore_env_state(env, state["env"])
+        random.setstate(state["rng"]["random"])
+        np.random.set_state(state["rng"]["numpy"])
+        torch.set_rng_state(state["rng"]["torch"])
+        start_time = last_time = time.time() - state["wall_time_s"]
+        print(f"resumed {checkpoint_path} at step {state['step']}", flush=True)
+    for step in range(first_step, args.total_steps + 1):
         if step <= args.learning_starts:
             action = env.action_space.sample()
         else:
@@ -378,7 +439,12 @@ if __name__ == "__main__":
             if step > args.learning_starts:  # before that there are no losses, and the SPS says nothing of training
                 line += f" | q_loss {q_loss.item():.2f} | alpha {alpha.item():.3f}"
                 line += f" | ETA {(args.total_steps - step) / sps / 60:.1f} min"
-            print(line, flush=True)
+            save_collection(checkpoint_path, dict(
+                identity=identity, step=step, obs=obs, snapshots=snapshots, log_alpha=log_alpha.detach().cpu(),
+                buffer=buffer.first(buffer.size), env=env_state(env), wall_time_s=time.time() - start_time,
+                rng=dict(random=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state()),
+                **{name: module.state_dict() for name, module in networks.items()}))
+            print(line, flush=True)  # after the checkpoint: a stop from here on resumes at this step
 
     print(f"trained {args.total_steps} steps in {(time.time() - start_time) / 60:.1f} min", flush=True)
     steps = np.array([s[0] for s in snapshots])
@@ -428,5 +494,6 @@ if __name__ == "__main__":
             "snapshot_steps": steps, "snapshot_returns": returns, "made_by": "rankirl scripts/make_dataset.py",
         })
         written.append((path, len(data["rewards"]), data_return))
+    os.remove(checkpoint_path)  # the datasets are complete: nothing left to resume
     for path, n, data_return in written:
         print(f"{path}  {n} transitions  mean data return {data_return:.1f}")

@@ -265,3 +265,31 @@ def test_write_is_atomic(tmp_path):
     assert os.listdir(tmp_path) == ["x.hdf5"]
     with h5py.File(path, "r") as f:
         assert len(f["rewards"]) == 3
+
+
+def test_a_stopped_collection_resumes_and_writes_what_an_unbroken_one_does(tmp_path):
+    flags = ["--env-id", "Hopper-v4", "--total-steps", "600", "--learning-starts", "200", "--snapshot-every", "200",
+             "--snapshot-eval-episodes", "1", "--random-size", "100", "--medium-size", "100", "--expert-size", "100",
+             "--batch-size", "16", "--seed", "5"]
+    unbroken, stopped = tmp_path / "unbroken", tmp_path / "stopped"
+    assert run_script(*flags, "--data-dir", str(unbroken)).returncode == 0
+    checkpoint = stopped / "hopper_collection.ckpt"
+    proc = subprocess.Popen([sys.executable, str(SCRIPT), *flags, "--data-dir", str(stopped)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    for line in proc.stdout:  # killed after its second snapshot, 200 SAC updates in
+        if line.startswith("step 400/"):
+            break
+    proc.kill()
+    proc.wait()
+    assert checkpoint.exists() and not (stopped / "hopper_expert-v2.hdf5").exists()
+    other = run_script(*[("6" if f == "5" else f) for f in flags], "--data-dir", str(stopped))
+    assert other.returncode != 0 and other.stderr.strip().splitlines()[-1] == (
+        f"error: {checkpoint}: a stopped collection with other flags (seed); pass the same flags, --no-resume, "
+        "or delete the file")
+    resumed = run_script(*flags, "--data-dir", str(stopped))
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert f"resumed {checkpoint} at step 400" in resumed.stdout and not checkpoint.exists()
+    for name in DATASETS:
+        with h5py.File(unbroken / md.d4rl_filename("Hopper-v4", name)) as a, h5py.File(stopped / md.d4rl_filename("Hopper-v4", name)) as b:
+            assert set(a) == set(b) and all(np.array_equal(a[k][()], b[k][()]) for k in a), name
+            assert all(np.array_equal(a.attrs[k], b.attrs[k]) for k in a.attrs), name
