@@ -371,6 +371,7 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
     # intra-op threads fighting another busy process for the cores were measured 40x slower than one thread
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # tiny values that build up in training's optimizer state slow every GEMM on CPU
     env.action_space.seed(args.seed)
     eval_env.action_space.seed(args.seed + 1)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
