@@ -6,6 +6,7 @@ import difflib
 import inspect
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -175,30 +176,157 @@ def test_benchmark_speed_on_cuda_without_a_gpu_says_so():
     assert result.stderr.strip().splitlines()[-1] == "error: --device cuda: no CUDA device here"
 
 
-def test_benchmark_speed_writes_its_figures(tmp_path):
+TINY_BENCHMARK = ["scripts/benchmark_speed.py", "--rollout-batch-size", "500", "--rollout-length", "3",
+                  "--policy-steps", "5", "--sac-updates", "5", "--eval-episodes", "1"]
+# what the README's speed table reports, which the default run measures
+README_FIGURES = ("matmul_gflops", "ensemble_bmm_gflops", "onednn_matmul_gflops", "onednn_ensemble_gflops",
+                  "ensemble_bf16_gflops", "sac_updates_per_s", "sac_gflops", "sac_efficiency",
+                  "rollout_transitions_per_s", "rollout_efficiency", "rollout_gflops", "rollout_bf16_transitions_per_s",
+                  "rollout_bf16_efficiency", "rollout_bf16_speedup", "rollout_bf16_efficiency_over_bf16",
+                  "iteration_seconds", "reward_s", "rollout_s", "sac_s", "eval_s", "rollout_floor_s", "sac_floor_s")
+SWEEP_FIGURES = ("sac_onednn_updates_per_s", "sac_onednn_gflops", "sac_onednn_efficiency",
+                 "rollout_onednn_transitions_per_s", "rollout_onednn_efficiency", "rollout_onednn_speedup",
+                 "world_model_steps_per_s", "world_model_onednn_steps_per_s", "rollout_silu_floor_s",
+                 "rollout_bf16_silu_floor_s")
+
+
+def _benchmark(tmp_path, *flags):
     out = tmp_path / "speed.json"
-    result = subprocess.run([sys.executable, "scripts/benchmark_speed.py", "--rollout-batch-size", "500", "--rollout-length", "3",
-                             "--policy-steps", "5", "--sac-updates", "5", "--eval-episodes", "1", "--bf16-rollouts", "--onednn", "--json", str(out)],
-                            cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
+    result = subprocess.run([sys.executable, *TINY_BENCHMARK, *flags, "--json", str(out)], cwd=ROOT,
+                            capture_output=True, text=True, timeout=600, env=ONE_THREAD)
     assert result.returncode == 0, result.stderr[-2000:]
-    figures = json.loads(out.read_text())
-    for key in ("sac_updates_per_s", "sac_efficiency", "rollout_efficiency", "rollout_bf16_speedup", "iteration_seconds", "reward_s",
-                "rollout_s", "sac_s", "eval_s", "rollout_floor_s", "sac_floor_s", "onednn_matmul_gflops", "sac_onednn_updates_per_s",
-                "sac_onednn_efficiency", "rollout_onednn_efficiency", "rollout_onednn_speedup", "world_model_steps_per_s",
-                "world_model_onednn_steps_per_s", "ensemble_bf16_gflops", "rollout_bf16_efficiency_over_bf16",
-                "rollout_silu_floor_s", "rollout_bf16_silu_floor_s"):
-        assert figures[key] > 0, key
+    return json.loads(out.read_text()), result.stdout
+
+
+def _check_figures(figures, keys):
+    for key in keys:
+        assert np.isfinite(figures[key]) and figures[key] > 0, key
+    for key in keys:
+        if "efficiency" in key:
+            assert 0 < figures[key] < 1.5, key
     # efficiencies are over the faster library's fp32 ceiling
-    assert figures["sac_efficiency"] == figures["sac_gflops"] / max(figures["matmul_gflops"], figures["onednn_matmul_gflops"])
+    ceiling = max(figures["matmul_gflops"], figures["onednn_matmul_gflops"])
+    assert figures["sac_efficiency"] == figures["sac_gflops"] / ceiling
     assert figures["iteration_seconds"] == sum(figures[k] for k in ("reward_s", "rollout_s", "sac_s", "eval_s"))
     # an update's FLOPs, counted here by hand for hopper (obs 11, act 3) at batch 256: forward F, backward 2F, and 1F
     # for the critics' input gradients in the actor's step; actor 11-256-256-256-6, each critic 14-256-256-256-1
-    f_actor, f_critic = 2 * 256 * (11 * 256 + 2 * 256 * 256 + 256 * 6), 2 * 2 * 256 * (14 * 256 + 2 * 256 * 256 + 256)
+    f_actor = 2 * 256 * (11 * 256 + 2 * 256 * 256 + 256 * 6)
+    f_critic = 2 * 2 * 256 * (14 * 256 + 2 * 256 * 256 + 256)
     assert figures["sac_gflops"] * 1e9 / figures["sac_updates_per_s"] == pytest.approx(4 * f_actor + 6 * f_critic)
-    # rollouts: per transition, the 5 elites' 14-200-200-200-200-22 forward and the actor's
-    per_step = 5 * 2 * (14 * 200 + 3 * 200 * 200 + 200 * 22) + 2 * (11 * 256 + 2 * 256 * 256 + 256 * 6)
+    # rollouts: per transition, the forward of all 7 members of hopper medium-replay's ensemble (U over all members,
+    # the variants' default), 14-200-200-200-200-22 each, and the actor's
+    per_step = 7 * 2 * (14 * 200 + 3 * 200 * 200 + 200 * 22) + 2 * (11 * 256 + 2 * 256 * 256 + 256 * 6)
     assert figures["rollout_gflops"] * 1e9 / figures["rollout_transitions_per_s"] == pytest.approx(per_step)
-    assert "sac_efficiency" in result.stdout and figures["cpu"]
+
+
+def _progress_lines(stdout):
+    """The measurements' start lines `[t s] what ...` and end lines `[t s] what: result (s s)`, each start ended."""
+    starts = re.findall(r"^\[ *([0-9.]+) s\] (.+) \.\.\.$", stdout, re.M)
+    ends = re.findall(r"^\[ *([0-9.]+) s\] (.+): (.+) \(([0-9.]+) s\)$", stdout, re.M)
+    assert starts and [what for _, what in starts] == [what for _, what, _, _ in ends]
+    clock = [float(t) for line in zip(starts, ends) for t in (line[0][0], line[1][0])]
+    assert clock == sorted(clock)
+    return [what for _, what in starts]
+
+
+def test_benchmark_speed_default_run_measures_the_readme_figures(tmp_path):
+    figures, stdout = _benchmark(tmp_path, "--bf16-rollouts")
+    _check_figures(figures, README_FIGURES)
+    assert figures["bf16_rollouts"] and not figures["all"] and not figures["onednn"] and figures["threads"] == 1
+    assert not [key for key in SWEEP_FIGURES + ("one_thread",) if key in figures]  # the sweep's, behind --all
+    steps = _progress_lines(stdout)
+    for what in ("SAC updates, PyTorch's GEMMs, timing 1 of 1", "rollouts, 500 x 3, bf16, timing 1 of 1",
+                 "reference iteration: rollouts, 500 x 3 in bf16", "reference iteration: 5 SAC updates"):
+        assert what in steps, (what, steps)
+    assert not [what for what in steps if "oneDNN's GEMMs" in what]
+    assert "sac_efficiency" in stdout and figures["cpu"] and figures["benchmark_s"] > 0
+
+
+def test_benchmark_speed_all_adds_the_sweep(tmp_path):
+    figures, stdout = _benchmark(tmp_path, "--all", "--repeats", "1")
+    _check_figures(figures, README_FIGURES + SWEEP_FIGURES)
+    assert figures["all"] and not figures["bf16_rollouts"]
+    assert "one_thread" not in figures  # already on one thread
+    steps = _progress_lines(stdout)
+    for what in ("SAC updates, oneDNN's GEMMs, timing 1 of 1", "rollouts, 500 x 3, oneDNN's GEMMs, timing 1 of 1",
+                 "world-model training, oneDNN's GEMMs, timing 1 of 1", "reference iteration: rollouts, 500 x 3"):
+        assert what in steps, (what, steps)
+
+
+def test_benchmark_speed_all_runs_the_sweep_again_on_one_thread(monkeypatch, capsys):
+    bench = load_script("scripts/benchmark_speed")
+    runs = []
+
+    def measure(s, args, full, repeats, progress, tag=""):
+        runs.append((full, repeats, tag, torch.get_num_threads()))
+        return dict(figure=float(torch.get_num_threads()))
+
+    fake = type("Setup", (), dict(starts=[0] * 5, horizon=3, members=7))  # all that main reads of it
+    monkeypatch.setattr(bench, "Setup", lambda args, device: fake)
+    monkeypatch.setattr(bench, "measure", measure)
+    torch.set_num_threads(2)
+    try:
+        results = bench.main(bench.Args(all=True))
+        assert torch.get_num_threads() == 2
+        assert runs == [(True, 2, "", 2), (True, 2, ", 1 thread", 1)]
+        assert results["figure"] == 2 and results["one_thread"] == dict(threads=1, figure=1.0)
+        runs.clear()
+        results = bench.main(bench.Args())
+        assert runs == [(False, 1, "", 2)] and "one_thread" not in results
+    finally:
+        torch.set_num_threads(1)
+    assert "one_thread.figure" in capsys.readouterr().out
+
+
+def test_benchmark_onednn_route_runs_pytorchs_math_on_onednn(monkeypatch):
+    """The sweep's oneDNN figures time the same computation: under the benchmark's own route, SAC updates, a model
+    step and world-model gradients agree with PyTorch's GEMMs to fp32 rounding, and oneDNN's GEMMs did run."""
+    bench = load_script("scripts/benchmark_speed")
+    v, wm = bench.load_variant("rankirl_rank"), bench.load_variant("world_model")
+    calls, gemm = [], bench.onednn_gemm
+    monkeypatch.setattr(bench, "onednn_gemm", lambda *a: calls.append(1) or gemm(*a))
+    routes = {False: bench.nullcontext, True: bench.onednn_gemms}
+    linear, baddbmm = torch.nn.functional.linear, torch.baddbmm
+
+    def close(a, b):
+        return a.shape == b.shape and (a - b).abs().max() <= 1e-4 * a.abs().max() + 1e-7
+
+    results = {}
+    for onednn, route in routes.items():
+        calls.clear()
+        torch.manual_seed(0)
+        actor, qf, qf_target = v.Actor(11, 3), v.TwinQ(11, 3), v.TwinQ(11, 3)
+        qf_target.load_state_dict(qf.state_dict())
+        log_alpha = torch.zeros(1, requires_grad=True)
+        optimizers = [torch.optim.Adam(m, lr=3e-4, fused=True)
+                      for m in (actor.parameters(), qf.parameters(), [log_alpha])]
+        batch = dict(observations=torch.randn(256, 11), actions=torch.rand(256, 3) * 2 - 1,
+                     next_observations=torch.randn(256, 11), rewards=torch.randn(256),
+                     dones=(torch.rand(256) < 0.1).float())
+        model = v.GaussianEnsemble(11, 3, num_members=7).eval().requires_grad_(False)
+        ensemble = wm.GaussianEnsemble(11, 3, num_members=7)
+        wm_batch = torch.randn(7, 256, 11), torch.randn(7, 256, 3), 0.1 * torch.randn(7, 256, 11)
+        with route():
+            losses = [v.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, v.Args(), -1.5)
+                      for _ in range(3)]
+            torch.manual_seed(1)
+            step = v.model_step(model, batch["observations"], batch["actions"], "max-std")
+            wm.gaussian_nll(ensemble, *wm_batch).backward()
+        networks = list(actor.parameters()) + list(qf.parameters())
+        results[onednn] = ([loss for update in losses for loss in update.values()], [p.grad for p in networks]
+                           + [p.detach() for p in networks] + list(step) + [p.grad for p in ensemble.parameters()])
+        assert (len(calls) > 0) == onednn
+        assert torch.nn.functional.linear is linear and torch.baddbmm is baddbmm  # restored on leaving
+    for a, b in zip(results[False][0], results[True][0]):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-5)
+    for a, b in zip(results[False][1], results[True][1]):
+        assert close(a, b)
+
+
+def test_benchmark_uses_no_onednn_code_of_the_variants():
+    """The variants and world_model.py keep no oneDNN path: the benchmark's oneDNN figures come from its own route."""
+    source = open(os.path.join(ROOT, "scripts/benchmark_speed.py")).read()
+    assert not re.findall(r"\b(?:v|wm|s\.v|s\.wm)\.\w*onednn\w*", source, re.I)
 
 
 SCRIPTS_WITH_ARGS = ["rankirl_ml.py", "rankirl_rank.py", "rankirl_ml_rank.py", "world_model.py", "scripts/make_dataset.py",
