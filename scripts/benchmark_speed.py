@@ -18,20 +18,23 @@ The default run measures, on the path the flags choose (--bf16-rollouts, on CUDA
   efficiency below is over; and the bf16 batched matmul (`ensemble_bf16_gflops`);
 - SAC: updates per second and `sac_efficiency` = the FLOP rate of those updates over the fp32 ceiling, and on
   CUDA also as replays of a captured CUDA graph of --cuda-graph-updates updates (`sac_graph_*`);
-- rollouts: model transitions per second of --rollout-batch-size rows with the full penalty and
-  `rollout_efficiency` over the batched-matmul fp32 ceiling, in fp32 and with bf16 matmuls (`rollout_bf16_*`, the
-  variants' --bf16-rollouts, also over the bf16 ceiling: `rollout_bf16_efficiency_over_bf16`), timed over the
-  first ROLLOUT_WINDOW steps (a step does the same work whatever has terminated);
+- rollouts on the flags' path: model transitions per second of --rollout-batch-size rows x h with the full
+  penalty, the iteration's own rollouts timed alone, and their FLOP rate over the batched-matmul fp32 ceiling: in
+  fp32 `rollout_transitions_per_s`, `rollout_efficiency`, `rollout_gflops`; with --bf16-rollouts
+  `rollout_bf16_transitions_per_s`, `rollout_bf16_efficiency` and, over the bf16 ceiling,
+  `rollout_bf16_efficiency_over_bf16`;
 - `iteration_seconds`: one reference iteration (the agent's rollouts and a reward update of rankirl_rank.py's
   50-step cap, the model rollouts of h steps, 1000 SAC updates on batches drawn as the variants draw them, an
   evaluation of --eval-episodes in the real env), measured once and split by phase (`reward_s`, `rollout_s`,
   `sac_s`, `eval_s`), on CUDA with the graph captured beforehand (as in a run once its model buffer is full), on
-  data and a world model the benchmark makes itself (random hopper transitions and an untrained ensemble: the
-  timings do not depend on what the weights are, since rollouts do the same work whatever terminates and the
-  evaluation is capped by --eval-episodes);
+  data and a world model the benchmark makes itself (random hopper transitions and an untrained ensemble: the work
+  does not depend on what the weights are, since rollouts run the same operations whatever terminates and the
+  evaluation is capped by --eval-episodes, though the values can still move the speed a little);
 - `rollout_floor_s`, `sac_floor_s`: the two big phases' FLOPs at the fp32 ceilings, the fastest they could be here.
 
---all adds, each the best of --repeats timings with the paths interleaved, and the rollouts over all h steps:
+--all adds every path, each the best of --repeats timings with the paths interleaved (the rollouts then timed on
+their own, not in the iteration):
+- rollouts in fp32 and in bf16 whatever the flags, and `rollout_bf16_speedup`;
 - SAC, rollouts and world-model training on oneDNN's fp32 GEMMs (`sac_onednn_*`, `rollout_onednn_*`,
   `world_model_onednn_steps_per_s`), through this script's own route (`onednn_gemms`; the variants have none);
 - world-model training steps per second (world_model.py's loss and fused Adam, 7 members x 256,
@@ -39,7 +42,8 @@ The default run measures, on the path the flags choose (--bf16-rollouts, on CUDA
 - `rollout_silu_floor_s`, `rollout_bf16_silu_floor_s`: the rollouts' model SiLUs at this device's SiLU rate,
   fp32 and bf16: elementwise work that no faster GEMM removes;
 - on CPU with more than one thread, `one_thread`: every figure above again on one thread (the iteration included).
-Keys a run does not measure are left out of its JSON (as the CUDA-only keys are on CPU).
+Keys a run does not measure are left out of its JSON (as the CUDA-only keys are on CPU). `onednn` stays in it,
+always false: the iteration runs on PyTorch's GEMMs, since the variants have no --onednn.
 """
 
 import importlib.util
@@ -58,7 +62,6 @@ import tyro
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV, DATASET = "hopper", "medium-replay"  # the reference setting
-ROLLOUT_WINDOW = 10  # rollout steps timed in the default run
 CEILING_WINDOW = {False: 0.5, True: 2.0}  # seconds each ceiling is timed for, in the default run and with --all
 NAMES = {"": "PyTorch's GEMMs", "onednn_": "oneDNN's GEMMs", "bf16_": "bf16", "graph_": "CUDA graphs"}  # the paths
 
@@ -297,36 +300,47 @@ def sac_speeds(s: Setup, args: Args, paths: dict, repeats: int, ceiling: float, 
     return out
 
 
-def rollout_speeds(s: Setup, paths: dict, steps: int, repeats: int, ceilings_: dict, progress: Progress,
-                   tag: str) -> dict:
-    """Model transitions per second of the whole batch over `steps` steps, per path, best of `repeats` interleaved."""
-    v = s.v
+def rollout_warmup(s: Setup, paths: dict, progress: Progress, tag: str) -> None:
+    """A short rollout of one CPU chunk on each path, so that the timed ones find their kernels ready."""
+    def run():
+        for route, bf16 in paths.values():
+            with route():
+                s.v.rollout(s.actor, s.model, s.starts[:2048], 2, s.v.hopper_done, s.penalty, bf16)
+    progress(f"rollouts warm-up, 2048 x 2, {', '.join(NAMES[path] for path in paths)}{tag}", run, lambda _: "done")
 
-    def seconds(path: str, rows: Optional[int] = None) -> float:
+
+def rollout_times(s: Setup, paths: dict, repeats: int, progress: Progress, tag: str) -> dict:
+    """Seconds of whole rollouts (the batch x h steps) per path, `repeats` of each, the paths interleaved."""
+    v, transitions = s.v, len(s.starts) * s.horizon
+
+    def seconds(path: str) -> float:
         route, bf16 = paths[path]
         with route():
-            return timed(lambda: v.rollout(s.actor, s.model, s.starts[:rows], steps, v.hopper_done, s.penalty, bf16),
+            return timed(lambda: v.rollout(s.actor, s.model, s.starts, s.horizon, v.hopper_done, s.penalty, bf16),
                          s.device, 1, warmup=False)
 
-    for path in paths:  # warm-up
-        seconds(path, 2048)
-    transitions = len(s.starts) * steps
     times = {path: [] for path in paths}
     for r in range(repeats):
         for path in paths:
-            times[path].append(progress(f"rollouts, {len(s.starts)} x {steps}, {NAMES[path]}{tag}, "
+            times[path].append(progress(f"rollouts, {len(s.starts)} x {s.horizon}, {NAMES[path]}{tag}, "
                                         f"timing {r + 1} of {repeats}",
                                         lambda: seconds(path), lambda t: f"{transitions / t:,.0f} transitions/s"))
-    out = {}
-    for path in paths:
+    return times
+
+
+def rollout_figures(s: Setup, times: dict, ceilings_: dict) -> dict:
+    """Transitions per second and efficiencies of the rollouts' best times, per path."""
+    out, transitions = {}, len(s.starts) * s.horizon
+    for path in times:
         out[f"rollout_{path}transitions_per_s"] = transitions / min(times[path])
         out[f"rollout_{path}efficiency"] = (s.per_step * out[f"rollout_{path}transitions_per_s"] / 1e9
                                             / ceilings_["ensemble_ceiling"])
-    for path in paths:
-        if path:
+    for path in times:
+        if path and "" in times:
             out[f"rollout_{path}speedup"] = out[f"rollout_{path}transitions_per_s"] / out["rollout_transitions_per_s"]
-    out["rollout_gflops"] = s.per_step * out["rollout_transitions_per_s"] / 1e9
-    if "bf16_" in paths:
+    if "" in times:
+        out["rollout_gflops"] = s.per_step * out["rollout_transitions_per_s"] / 1e9
+    if "bf16_" in times:
         out["rollout_bf16_efficiency_over_bf16"] = (s.per_step * out["rollout_bf16_transitions_per_s"] / 1e9
                                                     / ceilings_["ensemble_bf16_gflops"])
     return out
@@ -367,8 +381,9 @@ def world_model_speeds(s: Setup, paths: dict, repeats: int, progress: Progress, 
     return {f"world_model_{path}steps_per_s": 1 / min(t) for path, t in times.items()}
 
 
-def reference_iteration(s: Setup, args: Args, progress: Progress, tag: str) -> dict:
-    """One iteration, phase by phase, as rankirl_rank.py's main loop runs it at the reference setting."""
+def reference_iteration(s: Setup, args: Args, progress: Progress, tag: str) -> tuple:
+    """One iteration, phase by phase, as rankirl_rank.py's main loop runs it at the reference setting.
+    -> (its figures, the seconds of its rollouts alone, without filling the buffer)"""
     v, device, obs_dim, act_dim = s.v, s.device, s.obs_dim, s.act_dim
     reward_net = v.RewardNet(obs_dim, act_dim).to(device).eval()
     reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=s.sac_args.reward_lr,
@@ -385,16 +400,16 @@ def reference_iteration(s: Setup, args: Args, progress: Progress, tag: str) -> d
     graphs = device.type == "cuda" and args.cuda_graph_updates > 0
     optimizers = s.adam(capturable=True) if graphs else s.optimizers
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)  # a phase ends when its kernels do
-    out = {}
+    out, alone = {}, {}
 
-    def phase(key: str, what: str, fn):
+    def phase(key: str, what: str, fn, show=lambda t: f"{t:.1f} s"):
         def run():
             sync()
             start = time.perf_counter()
             fn()
             sync()
             return time.perf_counter() - start
-        out[key] = progress(f"reference iteration: {what}{tag}", run, lambda t: f"{t:.1f} s")
+        out[key] = progress(f"reference iteration: {what}{tag}", run, show)
 
     def reward():
         agent = v.rollout(s.actor, s.model, expert_sa[:, 0, :obs_dim], horizon, v.hopper_done, s.penalty,
@@ -404,7 +419,10 @@ def reference_iteration(s: Setup, args: Args, progress: Progress, tag: str) -> d
                         agent["mask"], expert_sa, expert_mask, v.PAL_REWARD_STEPS, None, s.sac_args)
 
     def rollouts():
+        start = time.perf_counter()
         branch = v.rollout(s.actor, s.model, s.starts, s.horizon, v.hopper_done, s.penalty, args.bf16_rollouts)
+        sync()
+        alone["s"] = time.perf_counter() - start
         buffer.add({k: val[branch["mask"]] for k, val in branch.items() if k != "mask"})
 
     def policy_updates(num_updates: int) -> dict:
@@ -416,7 +434,8 @@ def reference_iteration(s: Setup, args: Args, progress: Progress, tag: str) -> d
 
     phase("reward_s", f"agent rollouts and {v.PAL_REWARD_STEPS} reward steps", reward)
     phase("rollout_s", f"rollouts, {len(s.starts)} x {s.horizon}" + (" in bf16" if args.bf16_rollouts else ""),
-          rollouts)
+          rollouts, lambda t: f"{t:.1f} s, the rollouts alone {alone['s']:.1f} s "
+                              f"({transitions / alone['s']:,.0f} transitions/s)")
     if graphs:  # captured beforehand, as in a run once its model buffer is full; not part of the iteration's time
         def capture():
             start = time.perf_counter()
@@ -436,7 +455,7 @@ def reference_iteration(s: Setup, args: Args, progress: Progress, tag: str) -> d
     phase("eval_s", f"{args.eval_episodes} evaluation episodes",
           lambda: v.evaluate(s.actor, v.ENV_IDS[ENV], args.eval_episodes, args.seed))
     out["iteration_seconds"] = sum(out[k] for k in ("reward_s", "rollout_s", "sac_s", "eval_s"))
-    return out
+    return out, alone["s"]
 
 
 def measure(s: Setup, args: Args, full: bool, repeats: int, progress: Progress, tag: str = "") -> dict:
@@ -448,13 +467,19 @@ def measure(s: Setup, args: Args, full: bool, repeats: int, progress: Progress, 
     out = ceilings(s, full, progress, tag)
     matmul_ceiling, ensemble_ceiling = out.pop("matmul_ceiling"), out.pop("ensemble_ceiling")
     out |= sac_speeds(s, args, gemms, repeats, matmul_ceiling, progress, tag)
-    steps = s.horizon if full else min(s.horizon, ROLLOUT_WINDOW)
-    out |= rollout_speeds(s, rollout_paths, steps, repeats, out | dict(ensemble_ceiling=ensemble_ceiling), progress,
-                          tag)
+    # the default run times the rollouts of the flags' path only, those of its iteration: the steps of a rollout
+    # need not take equally long, so no shorter window stands in for the whole
+    flag_path = "bf16_" if args.bf16_rollouts else ""
+    if not full:
+        rollout_paths = {flag_path: rollout_paths[flag_path]}
+    rollout_warmup(s, rollout_paths, progress, tag)
+    times = rollout_times(s, rollout_paths, repeats, progress, tag) if full else {}
     if full:
         out |= silu_floors(s, progress, tag)
         out |= world_model_speeds(s, gemms, repeats, progress, tag)
-    out |= reference_iteration(s, args, progress, tag)
+    iteration, rollout_alone_s = reference_iteration(s, args, progress, tag)
+    times = times or {flag_path: [rollout_alone_s]}
+    out |= rollout_figures(s, times, out | dict(ensemble_ceiling=ensemble_ceiling)) | iteration
     # what the two big phases would take at the fp32 ceilings: the iteration's floor on this device in fp32
     out["rollout_floor_s"] = s.per_step * len(s.starts) * s.horizon / (ensemble_ceiling * 1e9)
     out["sac_floor_s"] = args.policy_steps * s.sac_flops / (matmul_ceiling * 1e9)

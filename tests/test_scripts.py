@@ -178,13 +178,13 @@ def test_benchmark_speed_on_cuda_without_a_gpu_says_so():
 
 TINY_BENCHMARK = ["scripts/benchmark_speed.py", "--rollout-batch-size", "500", "--rollout-length", "3",
                   "--policy-steps", "5", "--sac-updates", "5", "--eval-episodes", "1"]
-# what the README's speed table reports, which the default run measures
+# what the README's speed table reports, which the default run measures: on every path, and on the flags' path
 README_FIGURES = ("matmul_gflops", "ensemble_bmm_gflops", "onednn_matmul_gflops", "onednn_ensemble_gflops",
-                  "ensemble_bf16_gflops", "sac_updates_per_s", "sac_gflops", "sac_efficiency",
-                  "rollout_transitions_per_s", "rollout_efficiency", "rollout_gflops", "rollout_bf16_transitions_per_s",
-                  "rollout_bf16_efficiency", "rollout_bf16_speedup", "rollout_bf16_efficiency_over_bf16",
-                  "iteration_seconds", "reward_s", "rollout_s", "sac_s", "eval_s", "rollout_floor_s", "sac_floor_s")
-SWEEP_FIGURES = ("sac_onednn_updates_per_s", "sac_onednn_gflops", "sac_onednn_efficiency",
+                  "ensemble_bf16_gflops", "sac_updates_per_s", "sac_gflops", "sac_efficiency", "iteration_seconds",
+                  "reward_s", "rollout_s", "sac_s", "eval_s", "rollout_floor_s", "sac_floor_s")
+FP32_ROLLOUTS = ("rollout_transitions_per_s", "rollout_efficiency", "rollout_gflops")
+BF16_ROLLOUTS = ("rollout_bf16_transitions_per_s", "rollout_bf16_efficiency", "rollout_bf16_efficiency_over_bf16")
+SWEEP_FIGURES = ("rollout_bf16_speedup", "sac_onednn_updates_per_s", "sac_onednn_gflops", "sac_onednn_efficiency",
                  "rollout_onednn_transitions_per_s", "rollout_onednn_efficiency", "rollout_onednn_speedup",
                  "world_model_steps_per_s", "world_model_onednn_steps_per_s", "rollout_silu_floor_s",
                  "rollout_bf16_silu_floor_s")
@@ -216,7 +216,13 @@ def _check_figures(figures, keys):
     # rollouts: per transition, the forward of all 7 members of hopper medium-replay's ensemble (U over all members,
     # the variants' default), 14-200-200-200-200-22 each, and the actor's
     per_step = 7 * 2 * (14 * 200 + 3 * 200 * 200 + 200 * 22) + 2 * (11 * 256 + 2 * 256 * 256 + 256 * 6)
-    assert figures["rollout_gflops"] * 1e9 / figures["rollout_transitions_per_s"] == pytest.approx(per_step)
+    ensemble_ceiling = max(figures["ensemble_bmm_gflops"], figures["onednn_ensemble_gflops"])
+    for path in ("", "bf16_"):
+        if f"rollout_{path}transitions_per_s" in figures:
+            assert (figures[f"rollout_{path}efficiency"] * ensemble_ceiling * 1e9
+                    / figures[f"rollout_{path}transitions_per_s"] == pytest.approx(per_step))
+    if "rollout_gflops" in figures:
+        assert figures["rollout_gflops"] * 1e9 / figures["rollout_transitions_per_s"] == pytest.approx(per_step)
 
 
 def _progress_lines(stdout):
@@ -229,27 +235,39 @@ def _progress_lines(stdout):
     return [what for _, what in starts]
 
 
-def test_benchmark_speed_default_run_measures_the_readme_figures(tmp_path):
-    figures, stdout = _benchmark(tmp_path, "--bf16-rollouts")
-    _check_figures(figures, README_FIGURES)
-    assert figures["bf16_rollouts"] and not figures["all"] and not figures["onednn"] and figures["threads"] == 1
-    assert not [key for key in SWEEP_FIGURES + ("one_thread",) if key in figures]  # the sweep's, behind --all
-    steps = _progress_lines(stdout)
-    for what in ("SAC updates, PyTorch's GEMMs, timing 1 of 1", "rollouts, 500 x 3, bf16, timing 1 of 1",
-                 "reference iteration: rollouts, 500 x 3 in bf16", "reference iteration: 5 SAC updates"):
+@pytest.mark.parametrize("bf16", [False, True])
+def test_benchmark_speed_default_run_measures_the_readme_figures(tmp_path, bf16):
+    figures, stdout = _benchmark(tmp_path, *(["--bf16-rollouts"] if bf16 else []))
+    flag_path, other_path = (BF16_ROLLOUTS, FP32_ROLLOUTS) if bf16 else (FP32_ROLLOUTS, BF16_ROLLOUTS)
+    _check_figures(figures, README_FIGURES + flag_path)
+    assert figures["bf16_rollouts"] == bf16 and not figures["all"] and not figures["onednn"] and figures["threads"] == 1
+    assert not [key for key in other_path + SWEEP_FIGURES + ("one_thread",) if key in figures]  # behind --all
+    # the flags' rollouts are the iteration's own, timed without filling the buffer
+    transitions_per_s = figures[flag_path[0]]
+    assert 500 * 3 / figures["rollout_s"] < transitions_per_s
+    steps, warmed_up = _progress_lines(stdout), "bf16" if bf16 else "PyTorch's GEMMs"
+    for what in ("setup: rankirl_rank.py and world_model.py imported, networks and data made",
+                 "ceiling: 256 x 256 x 256 matmul, PyTorch's", "SAC updates, PyTorch's GEMMs, timing 1 of 1",
+                 f"rollouts warm-up, 2048 x 2, {warmed_up}",
+                 "reference iteration: agent rollouts and 50 reward steps",
+                 "reference iteration: rollouts, 500 x 3" + (" in bf16" if bf16 else ""),
+                 "reference iteration: 5 SAC updates", "reference iteration: 1 evaluation episodes"):
         assert what in steps, (what, steps)
-    assert not [what for what in steps if "oneDNN's GEMMs" in what]
+    assert not [what for what in steps if "oneDNN's GEMMs" in what or "timing 1 of 1" in what and "rollouts" in what]
+    assert f"{transitions_per_s:,.0f} transitions/s" in stdout
     assert "sac_efficiency" in stdout and figures["cpu"] and figures["benchmark_s"] > 0
 
 
 def test_benchmark_speed_all_adds_the_sweep(tmp_path):
     figures, stdout = _benchmark(tmp_path, "--all", "--repeats", "1")
-    _check_figures(figures, README_FIGURES + SWEEP_FIGURES)
+    _check_figures(figures, README_FIGURES + FP32_ROLLOUTS + BF16_ROLLOUTS + SWEEP_FIGURES)
     assert figures["all"] and not figures["bf16_rollouts"]
     assert "one_thread" not in figures  # already on one thread
     steps = _progress_lines(stdout)
-    for what in ("SAC updates, oneDNN's GEMMs, timing 1 of 1", "rollouts, 500 x 3, oneDNN's GEMMs, timing 1 of 1",
-                 "world-model training, oneDNN's GEMMs, timing 1 of 1", "reference iteration: rollouts, 500 x 3"):
+    for what in ("SAC updates, oneDNN's GEMMs, timing 1 of 1", "rollouts, 500 x 3, PyTorch's GEMMs, timing 1 of 1",
+                 "rollouts, 500 x 3, oneDNN's GEMMs, timing 1 of 1", "rollouts, 500 x 3, bf16, timing 1 of 1",
+                 "world-model training, oneDNN's GEMMs, timing 1 of 1", "SiLU floor: rollout_silu_floor_s",
+                 "reference iteration: rollouts, 500 x 3"):
         assert what in steps, (what, steps)
 
 
