@@ -2,7 +2,7 @@
 ends, then a table, and writes JSON.
 
     python scripts/benchmark_speed.py --json speed.json              # the README's speed table
-    python scripts/benchmark_speed.py --all --json speed_all.json    # the full sweep, about 8x as long
+    python scripts/benchmark_speed.py --all --json speed_all.json    # the full sweep, about 10x as long
 
 Uses the variant script's own code (rankirl_rank.py, imported by path) on the chosen device, in one process, so
 the ratios compare like with like, at the reference setting: hopper medium-replay with the defaults that
@@ -73,7 +73,7 @@ class Args:
     json: Optional[str] = None
     """write the figures to this JSON file"""
     all: bool = False
-    """the full sweep too: oneDNN's GEMMs, world-model training, SiLU floors, one-thread runs, best of --repeats; about 4x the default run's time (on 2 CPU threads: 6-10 min against 1.5-2.5)"""
+    """the full sweep too: every rollout path, oneDNN's GEMMs (on this script's own route), world-model training, SiLU floors, one-thread runs, best of --repeats; about 10x the default run's time (about 10 min where the default takes 1)"""
     rollout_batch_size: int = 50_000
     """start states per iteration (the reference setting)"""
     rollout_length: Optional[int] = None
@@ -85,7 +85,7 @@ class Args:
     eval_episodes: int = 10
     """evaluation episodes in the iteration"""
     bf16_rollouts: bool = False
-    """run the iteration's rollouts with the variants' --bf16-rollouts (fp32 and bf16 rollout speeds are always measured)"""
+    """run the iteration's rollouts, the only ones the default run times, with the variants' --bf16-rollouts (--all times both)"""
     cuda_graph_updates: int = 50
     """on CUDA: SAC updates per captured graph, for `sac_graph_*` and the iteration (0: the iteration runs eagerly)"""
     # on a shared machine the hypervisor's steal comes and goes, so the best of several interleaved timings is kept
@@ -166,8 +166,13 @@ def timed(fn, device, repeat: int, warmup: bool = True) -> float:
 
 
 def timed_for(fn, device, seconds: float) -> float:
-    """Seconds per call over about `seconds` of calls (at least 3), after a warm-up call that sizes the window."""
-    return timed(fn, device, max(3, int(seconds / timed(fn, device, 1))), warmup=False)
+    """Seconds per call over about `seconds` of calls (at least 3), after a warm-up and a doubling count of calls
+    that sizes the window (one call alone would misjudge it whenever the machine is busy)."""
+    fn()
+    calls = 1
+    while (per_call := timed(fn, device, calls, warmup=False)) * calls < seconds / 10:
+        calls *= 2
+    return timed(fn, device, max(3, int(seconds / per_call)), warmup=False)
 
 
 class Progress:
@@ -284,13 +289,18 @@ def sac_speeds(s: Setup, args: Args, paths: dict, repeats: int, ceiling: float, 
     seconds = {path: min(t) for path, t in seconds.items()}
     if s.device.type == "cuda" and args.cuda_graph_updates > 0:  # K updates to a captured graph
         optimizers = s.adam(capturable=True)
-        graph, _ = s.v.capture_cuda_graph(
-            lambda: [s.sac_update(s.batch, optimizers) for _ in range(args.cuda_graph_updates)][-1])
+
+        def updates():
+            return [s.sac_update(s.batch, optimizers) for _ in range(args.cuda_graph_updates)][-1]
+
+        graph = progress(f"CUDA graph capture of {args.cuda_graph_updates} SAC updates{tag}",
+                         lambda: s.v.capture_cuda_graph(updates)[0], lambda _: "captured")
         replays = max(1, args.sac_updates // args.cuda_graph_updates)
-        seconds["graph_"] = min(progress(f"SAC updates, CUDA graphs of {args.cuda_graph_updates}{tag}",
+        seconds["graph_"] = min(progress(f"SAC updates, CUDA graphs of {args.cuda_graph_updates}{tag}, timing {r + 1} "
+                                         f"of {repeats}",
                                          lambda: timed(graph.replay, s.device, replays) / args.cuda_graph_updates,
                                          lambda t: f"{1e3 * t:.2f} ms/update ({1 / t:.0f}/s)")
-                                for _ in range(repeats))
+                                for r in range(repeats))
         del graph
     out = {}
     for path, t in seconds.items():
@@ -389,7 +399,9 @@ def reference_iteration(s: Setup, args: Args, progress: Progress, tag: str) -> t
     reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=s.sac_args.reward_lr,
                                         weight_decay=s.sac_args.reward_weight_decay, fused=True)
     transitions = len(s.starts) * s.horizon
-    buffer = v.ModelBuffer(s.sac_args.model_retain_iterations * transitions, obs_dim, act_dim, device)
+    capacity = s.sac_args.model_retain_iterations * transitions
+    buffer = progress(f"reference iteration: a model buffer of {capacity:,} rows{tag}",
+                      lambda: v.ModelBuffer(capacity, obs_dim, act_dim, device), lambda _: "made")
     dataset = dict(observations=torch.randn(10_000, obs_dim, device=device),
                    actions=torch.rand(10_000, act_dim, device=device) * 2 - 1,
                    next_observations=torch.randn(10_000, obs_dim, device=device),
@@ -526,10 +538,15 @@ def main(args: Args) -> dict:
                    bf16_rollouts=args.bf16_rollouts, onednn=False, all=args.all)
     if device.type == "cuda":
         results["gpu"] = torch.cuda.get_device_name()
+    # other jobs slow every figure, and threads that wait on each other's far more: say so in the figures
+    results["load_average"] = os.getloadavg()[0]
     print(f"{'the full sweep' if args.all else 'the default run'} on {device} ({results['cpu']}, {threads} "
-          f"thread{'s' if threads > 1 else ''}), "
+          f"thread{'s' if threads > 1 else ''}, load average {results['load_average']:.1f} on {os.cpu_count()} CPUs), "
           f"{ENV} {DATASET}: {len(s.starts)} x {s.horizon} rollouts over {s.members} members, "
           f"{args.policy_steps} SAC updates; best of {repeats}", flush=True)
+    if results["load_average"] > 0.5 * (os.cpu_count() or 1):
+        print("warning: other jobs are running here: the figures will be slower than this machine's, and with more "
+              "than one thread far slower (OMP_NUM_THREADS=1 suffers least)", flush=True)
     results |= measure(s, args, args.all, repeats, progress)
     if args.all and device.type == "cpu" and threads > 1:
         torch.set_num_threads(1)
