@@ -1,18 +1,14 @@
 """rankirl, variant "Rank loss": offline IRL as a ranking game in a conservative world-model MDP.
 
-Implements the contribution of "Ranking Games Meet Generative World Models for Offline Inverse Reinforcement
-Learning" (Phan & Nguyen): the reward is learned with rank-game's ranking loss (Sikchi, Saran, Goo, Niekum,
-TMLR 2023, arXiv 2202.03481) with mixup-generated rankings and exp-beta targets (eq. 5-6), inside Offline
-ML-IRL's bi-level game (Zeng, Li, Garcia, Hong, NeurIPS 2023, arXiv 2302.07457): SAC (Haarnoja et al. 2018,
-arXiv 1801.01290) is soft-optimal for r(s, a) - lambda * U(s, a) on MOPO-style penalized model rollouts (Yu et
-al. 2020, arXiv 2005.13239), and the reward regresses agent behaviour to 0, expert behaviour to k and their
-mixes to the levels between.
+"Ranking Games Meet Generative World Models for Offline Inverse Reinforcement Learning" (Phan & Nguyen): the
+reward learns by rank-game's ranking loss (arXiv 2202.03481; agent 0, expert k, mixup mixes between, eq. 5-6) in
+Offline ML-IRL's bi-level game (arXiv 2302.07457): SAC (arXiv 1801.01290) is soft-optimal for r(s, a) - lambda *
+U(s, a) on MOPO's penalized model rollouts (arXiv 2005.13239).
 
     python rankirl_rank.py --env hopper
 
-A line-aligned copy of rankirl_ml.py: `diff rankirl_ml.py rankirl_rank.py` shows only the reward loss and its
-flags; rankirl_ml_rank.py adds the ML loss back. Neither training nor the reward ever reads the dataset's
-rewards or the true environment; the real gymnasium env is used for evaluation only.
+A line-aligned copy of rankirl_ml.py (`diff rankirl_ml.py rankirl_rank.py`: the reward loss and its flags);
+rankirl_ml_rank.py adds the ML loss back. No dataset rewards are read; the real env only evaluates.
 """
 import copy
 import csv
@@ -23,11 +19,10 @@ import signal
 import subprocess
 import sys
 import time
-import urllib.error
 import urllib.request
 import warnings
 from dataclasses import asdict, dataclass
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import gymnasium as gym
 import h5py
@@ -38,6 +33,8 @@ import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
+PER_TASK = tyro.conf.arg(help_behavior_hint="(default: per task, above)")  # resolve() fills in the None
+
 
 @dataclass
 class Args:
@@ -47,46 +44,42 @@ class Args:
     env: Literal["hopper", "halfcheetah", "walker2d"] = "hopper"
     """the MuJoCo task"""
     dataset: Literal["random", "medium", "medium-replay", "medium-expert", "expert"] = "medium-replay"
-    """the D4RL dataset D of transitions (s, a, s') that the world model was trained on"""
+    """the D4RL dataset D of transitions (s, a, s') the world model was trained on"""
     data_dir: str = os.environ.get("D4RL_DATASET_DIR", os.path.expanduser("~/.d4rl/datasets"))
-    """where D4RL files live (default $D4RL_DATASET_DIR, else ~/.d4rl/datasets); missing files are downloaded"""
+    """where D4RL files live; missing ones are downloaded"""
     dataset_path: Optional[str] = None
-    """read this D4RL-format hdf5 file or Minari main_data.hdf5 instead of the D4RL file in --data-dir"""
+    """this D4RL-format hdf5 or Minari main_data.hdf5 instead"""
     expert_dataset_path: Optional[str] = None
-    """expert demonstrations (default: D4RL's <env>-expert-v2 in --data-dir)"""
+    """expert demonstrations (None: D4RL's <env>-expert-v2)"""
     num_expert_trajs: int = 10
-    """number of expert trajectories, taken from the start of the expert file"""
+    """expert trajectories, the file's first"""
     # world model
     world_model_path: Optional[str] = None
-    """checkpoint of world_model.py (default {output_dir}/world_models/{env}-{dataset}.pt; trained if missing)"""
+    """world_model.py's checkpoint, trained if missing (None: {output_dir}/world_models/{env}-{dataset}.pt)"""
     world_model_max_epochs: Optional[int] = None
-    """--max-epochs for world_model.py when the world model has to be trained first"""
+    """world_model.py's --max-epochs, if it trains the world model"""
     # conservative MDP (eq. 2b)
-    penalty: Optional[Literal["max-std", "ensemble-std", "ensemble-var"]] = None
-    """uncertainty U(s, a) (default per task, see TASK_DEFAULTS)"""
-    penalty_coef: Optional[float] = None
-    """lambda in r(s, a) - lambda * U(s, a) (default per task)"""
-    # MOPO's and Offline ML-IRL's code take U over all members, next states from the elites only
+    penalty: Annotated[Optional[Literal["max-std", "ensemble-std", "ensemble-var"]], PER_TASK] = None
+    """uncertainty U(s, a)"""
+    penalty_coef: Annotated[Optional[float], PER_TASK] = None
+    """lambda in r(s, a) - lambda * U(s, a)"""
     penalty_members: Literal["elites", "all"] = "all"
-    """ensemble members U(s, a) is taken over: the elites, which also make the next states, or all of them"""
-    rollout_length: Optional[int] = None
-    """model rollout horizon h (default per task)"""
+    """members U(s, a) is taken over: the elites (which make s') or all (MOPO's, ML-IRL's code)"""
+    rollout_length: Annotated[Optional[int], PER_TASK] = None
+    """model rollout horizon h"""
     rollout_batch_size: int = 50_000
-    """start states drawn from the dataset for model rollouts, each iteration"""
+    """start states of model rollouts per iteration"""
     bf16_rollouts: bool = False
-    """bf16 autocast of the world model's and actor's matmuls in rollouts: faster on AMX / AVX-512 BF16 CPUs and GPUs; penalty within 1% of fp32"""
-    onednn: bool = False
-    """fp32 GEMMs on oneDNN instead of MKL (CPU only): faster SAC and rollouts on AMD CPUs, where MKL runs at AVX2 speed, slower on Intel ones; same math up to rounding"""
+    """rollouts' matmuls in bf16; the penalty within 1% of fp32"""
     model_retain_iterations: int = 5
-    """the model buffer keeps the rollouts of this many iterations"""
+    """iterations of rollouts the model buffer keeps"""
     real_ratio: float = 0.05
-    """fraction of each SAC batch drawn from the dataset instead of model rollouts"""
-    # the expert's states are where the policy must act well, and medium-replay data rarely reaches them
+    """fraction of each SAC batch from D instead of model rollouts"""
     expert_start_ratio: float = 0.0
-    """fraction of rollout starts drawn from the expert demonstrations' first --reward-horizon states, not D; 0: D only, as in MOPO and ML-IRL"""
+    """fraction of rollout starts from the expert's states, rare in D; 0: D only (MOPO)"""
     # SAC
     iterations: int = 1000
-    """iterations of Algorithm 1"""
+    """iterations of Alg. 1"""
     policy_steps: int = 1000
     """SAC updates per iteration"""
     batch_size: int = 256
@@ -102,53 +95,50 @@ class Args:
     alpha_lr: float = 3e-4
     """entropy temperature learning rate"""
     target_entropy_scale: float = 0.5
-    """SAC's entropy target is -scale * |A| (Offline ML-IRL's code: 0.5; CleanRL's: 1)"""
+    """SAC's entropy target -scale * |A| (ML-IRL's code: 0.5; CleanRL's: 1)"""
     # reward learning
     reward_lr: float = 1e-4
     """reward net Adam learning rate"""
     reward_weight_decay: float = 1e-3
     """reward net Adam weight decay"""
     reward_horizon: int = 200
-    """steps of each expert trajectory, and of each agent rollout from the same initial state, in a reward update"""
+    """steps of each expert trajectory and agent rollout in a reward update"""
     leader: Literal["pal", "ral"] = "pal"
-    """pal: the reward follows, refit on the newest rollouts; ral: the reward leads with small steps on all rollouts so far"""
+    """pal: the reward follows, refit on the newest rollouts; ral: it leads, steps on all rollouts so far"""
     reward_every: int = 1
     """iterations between reward updates"""
-    reward_steps: Optional[int] = None
-    """gradient steps per reward update (default: pal: PAL_REWARD_STEPS, ML 10, Rank and ML + Rank 50, a cap with early stopping; ral: 5, fixed)"""
+    reward_steps: Annotated[Optional[int], PER_TASK] = None
+    """gradient steps per reward update: pal's cap; ral's count"""
     reward_patience: int = 3
-    """pal: stop a reward update after this many steps without a lower held-out loss; 0: no held-out fifth, every update takes --reward-steps steps on all time steps"""
+    """pal: stop after this many steps without a lower held-out loss; 0: no holdout, all steps"""
     rank_k: float = 10.0
     """k: the expert's regression target; the agent's is 0 (eq. 5)"""
     rank_beta: float = -1.0
-    """beta of the exp-beta targets: 0 is linear, < 0 concave (rank-game uses -1 on MuJoCo locomotion)"""
+    """beta of the exp-beta targets: 0 linear, < 0 concave (rank-game's -1 on MuJoCo)"""
     rank_levels: int = 6
-    """ranking levels p + 2 of eq. 6, agent and expert included, evenly spaced in lambda"""
+    """ranking levels p + 2 of eq. 6, agent and expert included, even in lambda"""
     # evaluation and logging
     eval_every: int = 5
     """iterations between evaluations in the real env"""
     eval_episodes: int = 10
     """deterministic episodes per evaluation"""
-    eval_env_id: Optional[str] = None
-    """gymnasium env for evaluation (default Hopper-v4 / HalfCheetah-v4 / Walker2d-v4)"""
+    eval_env_id: Annotated[Optional[str], PER_TASK] = None
+    """gymnasium env for evaluation"""
     seed: int = 1
-    """seed of random, numpy, torch and the evaluation episodes"""
+    """seed of everything, evaluation included"""
     cuda: bool = True
     """use CUDA when available"""
     cuda_graph_updates: int = 0
-    """on CUDA: run SAC as replays of a captured CUDA graph of this many updates (must divide --policy-steps): no launch costs; 0: eager"""
+    """on CUDA: SAC as replays of a graph of this many updates (dividing --policy-steps); 0: eager"""
     output_dir: str = "runs"
     """runs are written to {output_dir}/{run_name}"""
     save_every: int = 25
-    """iterations between checkpoints; one is also written at the end and on SIGINT / SIGTERM"""
+    """iterations between checkpoints (also at the end and on SIGINT / SIGTERM)"""
     resume: Optional[str] = None
-    """continue the run in this directory from its checkpoint (give the original run's flags too)"""
+    """continue the run in this directory (with the original run's flags)"""
 
 
-# (rollout length h, penalty coefficient lambda, penalty U) from Offline ML-IRL's per-task configs (README).
-# Pairs they do not list borrow a neighbour: expert data is as narrow as medium-expert, random data as broad
-# as medium-replay.
-RAL_REWARD_STEPS = 5  # the leading reward's few, fixed steps per update (PAL's count is the loss's: PAL_REWARD_STEPS)
+# (h, lambda, U): Offline ML-IRL's configs; expert data borrows medium-expert's, random medium-replay's
 TASK_DEFAULTS = {
     ("hopper", "medium"): (43, 37.28, "ensemble-std"),
     ("hopper", "medium-replay"): (43, 5.90, "max-std"),
@@ -160,52 +150,77 @@ TASK_DEFAULTS = {
     ("walker2d", "medium-replay"): (37, 0.99, "ensemble-std"),
     ("walker2d", "medium-expert"): (37, 0.99, "ensemble-std"),
 }
-TASK_DEFAULTS.update({(env, "expert"): TASK_DEFAULTS[(env, "medium-expert")] for env in ("hopper", "halfcheetah", "walker2d")})
-TASK_DEFAULTS.update({(env, "random"): TASK_DEFAULTS[(env, "medium-replay")] for env in ("hopper", "halfcheetah", "walker2d")})
+TASK_DEFAULTS |= {(env, "expert"): TASK_DEFAULTS[(env, "medium-expert")] for env, _ in list(TASK_DEFAULTS)}
+TASK_DEFAULTS |= {(env, "random"): TASK_DEFAULTS[(env, "medium-replay")] for env, _ in list(TASK_DEFAULTS)}
+RAL_REWARD_STEPS = 5  # a leader's few, fixed steps (PAL's cap is the loss's, PAL_REWARD_STEPS)
 
 
-# ---- data: D4RL files (or Minari's layout), checked against the env; rewards never read ----
+def resolve(args: Args) -> Args:
+    """Per-task defaults filled in and every flag checked, before the run."""
+    rollout_length, penalty_coef, penalty = TASK_DEFAULTS[(args.env, args.dataset)]
+    args.rollout_length = rollout_length if args.rollout_length is None else args.rollout_length
+    args.penalty_coef = penalty_coef if args.penalty_coef is None else args.penalty_coef
+    args.penalty = args.penalty or penalty
+    if args.reward_steps is None:
+        args.reward_steps = PAL_REWARD_STEPS if args.leader == "pal" else RAL_REWARD_STEPS
+    args.eval_env_id = args.eval_env_id or ENV_IDS[args.env]
+    flag = {k: f"--{k.replace('_', '-')} {v}" for k, v in asdict(args).items()}
+    counts = ("num_expert_trajs", "rollout_batch_size", "rollout_length", "model_retain_iterations", "iterations",
+              "policy_steps", "batch_size", "reward_horizon", "reward_every", "reward_steps", "eval_every",
+              "eval_episodes", "save_every")
+    errors = [f"{flag[k]}: must be at least 1" for k in counts if getattr(args, k) < 1]
+    errors += [f"{flag[k]}: must be in [0, 1)" for k in ("real_ratio", "expert_start_ratio")
+               if not 0 <= getattr(args, k) < 1]
+    graphs, cuda = args.cuda_graph_updates, args.cuda and torch.cuda.is_available()
+    errors += [error for failed, error in [
+        (args.reward_patience < 0, f"{flag['reward_patience']}: must be at least 0 (0: no early stopping)"),
+        (graphs < 0 or (graphs > 0 and not cuda), f"{flag['cuda_graph_updates']}: needs CUDA and a count >= 1"),
+        (graphs > 0 and args.policy_steps % graphs, f"{flag['cuda_graph_updates']} must divide {flag['policy_steps']}"),
+        (args.rank_levels < 2, f"{flag['rank_levels']}: need at least 2 levels, the agent's and the expert's"),
+    ] if failed]
+    if errors:
+        raise SystemExit(f"error: {errors[0]}")
+    return args
+
+
+# ---- data: D4RL files (or Minari's), checked against the env; rewards never read ----
 D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file_name}"
 ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
-D4RL_REF_SCORES = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0), "walker2d": (1.629008, 4592.3)}
-
-
-def d4rl_file_name(env: str, dataset: str) -> str:
-    return f"{env}_{dataset.replace('-', '_')}-v2.hdf5"
+D4RL_REF_SCORES = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0),
+                   "walker2d": (1.629008, 4592.3)}
 
 
 def download(url: str, path: str) -> None:
-    """Download to a temporary name and rename when complete, so a broken download never looks finished."""
+    """Download under a temporary name, renamed when complete: a broken download never looks finished."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     partial = path + ".part"
     try:
         with urllib.request.urlopen(url, timeout=60) as response, open(partial, "wb") as f:
-            total, done = int(response.headers.get("Content-Length") or 0), 0
+            total = int(response.headers.get("Content-Length") or 0)
             while chunk := response.read(1 << 20):
                 f.write(chunk)
-                done += len(chunk)
-                print(f"\rdownloading {url}: {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
-        print()
-        if total and done != total:  # a connection closed early ends the read loop as if the file were complete
-            raise OSError(f"got {done} of {total} bytes")
+                print(f"\rdownloading {url}: {f.tell() / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
+            print()
+            if total and f.tell() != total:  # a connection closed early ends the loop too
+                raise OSError(f"got {f.tell()} of {total} bytes")
         os.replace(partial, path)
-    except (OSError, urllib.error.URLError) as e:
+    except OSError as e:  # urllib's errors are OSErrors
         if os.path.exists(partial):
             os.remove(partial)
         raise SystemExit(f"error: download of {url} failed ({e}); fetch it by hand and save it as {path}")
 
 
 def find_dataset(env: str, dataset: str, data_dir: str, dataset_path: Optional[str]) -> str:
-    if dataset_path is not None:
-        return dataset_path
-    path = os.path.join(data_dir, d4rl_file_name(env, dataset))
-    if not os.path.exists(path):
-        download(D4RL_URL.format(file_name=d4rl_file_name(env, dataset)), path)
+    """`dataset_path` if given, else D4RL's file in `data_dir`, downloaded if missing."""
+    file_name = f"{env}_{dataset.replace('-', '_')}-v2.hdf5"
+    path = os.path.join(data_dir, file_name) if dataset_path is None else dataset_path
+    if dataset_path is None and not os.path.exists(path):
+        download(D4RL_URL.format(file_name=file_name), path)
     return path
 
 
 def load_dataset(path: str, env_id: str) -> dict:
-    """Transitions (s, a, s') with terminals and timeouts, as float32 / bool numpy arrays of equal length."""
+    """Transitions (s, a, s'), terminals and timeouts, as float32 / bool numpy arrays."""
     if not os.path.isfile(path):
         raise SystemExit(f"error: {path}: no such file; pass --dataset-path or --data-dir")
     if not h5py.is_hdf5(path):
@@ -219,9 +234,8 @@ def load_dataset(path: str, env_id: str) -> dict:
             terminals, timeouts = f["terminals"][:].astype(bool), f["timeouts"][:].astype(bool)
             if "next_observations" in f:
                 next_obs = f["next_observations"][:]
-            else:  # the next row is s' only inside an episode: drop each episode's last step, whose s' is unknown
-                episode_end = terminals | timeouts
-                episode_end[-1] = True
+            else:  # the next row is s' only inside an episode
+                episode_end = np.append((terminals | timeouts)[:-1], True)
                 keep = ~episode_end
                 obs, actions, next_obs = obs[keep], actions[keep], np.concatenate([obs[1:], obs[-1:]])[keep]
                 terminals, timeouts = np.zeros(len(obs), bool), np.append(episode_end[1:], True)[keep]
@@ -242,82 +256,36 @@ def load_dataset(path: str, env_id: str) -> dict:
     env = gym.make(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     if obs.ndim != 2 or obs.shape[1] != obs_dim or next_obs.shape != obs.shape:
-        raise SystemExit(f"error: {path}: observations have shape {obs.shape}, {env_id} needs (N, {obs_dim}); check --env")
+        raise SystemExit(f"error: {path}: observations have shape {obs.shape}, {env_id} needs (N, {obs_dim}); "
+                         "check --env")
     if actions.ndim != 2 or actions.shape != (len(obs), act_dim):
         raise SystemExit(f"error: {path}: actions have shape {actions.shape}, {env_id} needs ({len(obs)}, {act_dim})")
     if len(terminals) != len(obs) or len(timeouts) != len(obs):
         raise SystemExit(f"error: {path}: terminals/timeouts do not have {len(obs)} rows like the observations")
     if not (np.isfinite(obs).all() and np.isfinite(next_obs).all() and np.isfinite(actions).all()):
         raise SystemExit(f"error: {path}: observations or actions contain NaN or inf")
-    return dict(
-        observations=obs.astype(np.float32),
-        actions=actions.astype(np.float32),
-        next_observations=next_obs.astype(np.float32),
-        terminals=terminals,
-        timeouts=timeouts,
-    )
+    return dict(observations=obs.astype(np.float32), actions=actions.astype(np.float32),
+                next_observations=next_obs.astype(np.float32), terminals=terminals, timeouts=timeouts)
 
 
 def load_expert_trajectories(path: str, env_id: str, num_trajs: int, horizon: int):
-    """The first `num_trajs` trajectories (split at terminals and timeouts), cut or padded to `horizon` steps.
-    Returns obs [N, H, obs_dim], actions [N, H, act_dim] and a mask [N, H] of the real steps."""
+    """The first `num_trajs` trajectories, cut or padded to `horizon`: obs, actions [N, H, d], mask [N, H]."""
     data = load_dataset(path, env_id)
     ends = np.flatnonzero(data["terminals"] | data["timeouts"]) + 1
     if len(ends) == 0 or ends[-1] != len(data["observations"]):
         ends = np.append(ends, len(data["observations"]))
     if num_trajs > len(ends):
-        raise SystemExit(f"error: {path}: --num-expert-trajs {num_trajs} asked for, "
-                         f"but the file has only {len(ends)} trajectories")
-    starts = np.concatenate([[0], ends[:-1]])
+        raise SystemExit(f"error: {path}: --num-expert-trajs {num_trajs} asked for, but the file has only {len(ends)} "
+                         "trajectories")
     obs = np.zeros((num_trajs, horizon, data["observations"].shape[1]), np.float32)
     actions = np.zeros((num_trajs, horizon, data["actions"].shape[1]), np.float32)
     mask = np.zeros((num_trajs, horizon), bool)
-    for i, (start, end) in enumerate(zip(starts[:num_trajs], ends[:num_trajs])):
+    for i, (start, end) in enumerate(zip(np.concatenate([[0], ends[:-1]]), ends[:num_trajs])):
         length = min(end - start, horizon)
         obs[i, :length] = data["observations"][start : start + length]
         actions[i, :length] = data["actions"][start : start + length]
         mask[i, :length] = True
     return obs, actions, mask
-
-
-# ---- fp32 GEMMs on oneDNN (--onednn) ----
-# PyTorch runs fp32 matmuls on CPU through MKL, which on AMD CPUs runs at about the AVX2 rate even where they have
-# AVX-512: half the FLOP rate of oneDNN, the library PyTorch already uses for bf16 (scripts/benchmark_speed.py
-# measures both). On Intel CPUs MKL runs at full speed and the per-call cost of oneDNN makes it slower: there,
-# leave it off. --onednn sends the fp32 layers' GEMMs, forward and backward, to oneDNN: the same fp32 sums in
-# another order.
-ONEDNN_GEMMS = False  # set from --onednn
-
-
-def onednn_gemm(a: torch.Tensor, b: torch.Tensor, bias: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """a @ b.T (+ bias) in fp32 on oneDNN: a [M, K], b [N, K], strided views allowed"""
-    return torch.ops.mkldnn._linear_pointwise(a, b, bias, "none", [], "")
-
-
-class OneDNNLinear(torch.autograd.Function):
-    """F.linear(x, weight, bias) with its backward's two GEMMs, skipping the gradients nobody needs, as autograd does"""
-
-    @staticmethod
-    def forward(ctx, x, weight, bias):
-        ctx.save_for_backward(x, weight)
-        return onednn_gemm(x, weight, bias)
-
-    @staticmethod
-    def backward(ctx, grad):
-        x, weight = ctx.saved_tensors
-        need_x, need_weight, need_bias = ctx.needs_input_grad
-        return (onednn_gemm(grad, weight.t()) if need_x else None, onednn_gemm(grad.t(), x.t()) if need_weight else None,
-                grad.sum(0) if need_bias else None)
-
-
-def use_onednn(x: torch.Tensor) -> bool:
-    # bf16 autocast already runs on oneDNN, and CUDA has its own GEMMs
-    return ONEDNN_GEMMS and x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
-
-
-class Linear(nn.Linear):
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return OneDNNLinear.apply(x, self.weight, self.bias) if use_onednn(x) else F.linear(x, self.weight, self.bias)
 
 
 # ---- the world model: copied from world_model.py; next states come from the elites only ----
@@ -331,8 +299,6 @@ class EnsembleLinear(nn.Module):
         self.bias = nn.Parameter(torch.empty(num_members, 1, out_dim).uniform_(-bound, bound))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [E, B, in] -> [E, B, out]
-        if use_onednn(x):  # one GEMM per member
-            return torch.stack([OneDNNLinear.apply(x_i, w.t(), b[0]) for x_i, w, b in zip(x, self.weight, self.bias)])
         return torch.baddbmm(self.bias, x, self.weight)
 
 
@@ -345,7 +311,7 @@ class GaussianEnsemble(nn.Module):
         self.input_clip = input_clip
         dims = [obs_dim + act_dim] + [hidden_dim] * num_layers + [2 * obs_dim]
         self.layers = nn.ModuleList(EnsembleLinear(num_members, i, o) for i, o in zip(dims[:-1], dims[1:]))
-        # learned bounds on the log-variance, so that it extrapolates no further than the data allowed
+        # learned log-variance bounds: no wider than the data allowed
         self.max_logvar = nn.Parameter(torch.full((obs_dim,), 0.5))
         self.min_logvar = nn.Parameter(torch.full((obs_dim,), -10.0))
         self.register_buffer("input_mean", torch.zeros(obs_dim + act_dim))
@@ -372,14 +338,13 @@ def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device, da
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
         config = checkpoint["config"]
-    except Exception as e:
+    except Exception as e:  # torch's own message spans lines
         raise SystemExit(f"error: {path}: not a rankirl world model ({type(e).__name__}); "
-                         "train one with world_model.py")  # torch's text spans lines
+                         "train one with world_model.py")
     if checkpoint["env"] != env or (config["obs_dim"], config["act_dim"]) != (obs_dim, act_dim):
-        raise SystemExit(
-            f"error: {path}: world model for {checkpoint['env']} (obs {config['obs_dim']}, act {config['act_dim']}), "
-            f"not {env} (obs {obs_dim}, act {act_dim}); pass the right --world-model-path"
-        )
+        raise SystemExit(f"error: {path}: world model for {checkpoint['env']} (obs {config['obs_dim']}, act "
+                         f"{config['act_dim']}), not {env} (obs {obs_dim}, act {act_dim}); pass the right "
+                         "--world-model-path")
     if checkpoint.get("dataset_path", os.path.abspath(dataset_path)) != os.path.abspath(dataset_path):
         print(f"warning: {path} was trained on {checkpoint['dataset_path']}, "
               f"not on this run's {os.path.abspath(dataset_path)}")
@@ -387,13 +352,12 @@ def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device, da
     model.load_state_dict(checkpoint["state_dict"])
     if penalty_members == "elites":  # the other members would never be used: drop them
         for layer in model.layers:
-            layer.weight = nn.Parameter(layer.weight[model.elites])
-            layer.bias = nn.Parameter(layer.bias[model.elites])
+            layer.weight, layer.bias = nn.Parameter(layer.weight[model.elites]), nn.Parameter(layer.bias[model.elites])
         model.elites = torch.arange(len(model.elites), device=device)
     return model.eval().requires_grad_(False)
 
 
-# termination functions of the real envs (gymnasium v4 `is_healthy`), on next states [B, obs_dim] -> [B] bool
+# the real envs' terminations (gymnasium v4 `is_healthy`), on next states
 def hopper_done(obs: torch.Tensor) -> torch.Tensor:
     height, angle = obs[:, 0], obs[:, 1]
     healthy = (obs[:, 1:].abs() < 100).all(-1) & (height > 0.7) & (angle.abs() < 0.2)
@@ -407,34 +371,28 @@ def walker2d_done(obs: torch.Tensor) -> torch.Tensor:
 
 
 def halfcheetah_done(obs: torch.Tensor) -> torch.Tensor:
-    return ~torch.isfinite(obs).all(-1)  # never terminates; only a diverged model state ends a branch
+    return ~torch.isfinite(obs).all(-1)  # only a diverged model state ends a branch
 
 
 TERMINATION_FNS = {"hopper": hopper_done, "walker2d": walker2d_done, "halfcheetah": halfcheetah_done}
 
 
-# ---- the conservative MDP (eq. 2b): model steps with uncertainty U(s, a), and rollouts ----
+# ---- the conservative MDP (eq. 2b): model steps with uncertainty U(s, a) ----
 @torch.no_grad()
 def model_step(model: GaussianEnsemble, obs: torch.Tensor, act: torch.Tensor, penalty: str, bf16: bool = False):
-    """s' ~ a random elite per sample (as MBPO and MOPO); U(s, a) from all members the model holds (all, unless
-    --penalty-members elites). [B, obs_dim] -> next_obs [B, obs_dim], U [B]"""
-    # on CPU the forward in chunks of 2048 rows keeps the [E, rows, 200] activations in cache: 1.7x faster at 50,000
-    # rows on this CPU, same numbers (a GPU takes the batch whole, in fewer launches); the noise below is still drawn
-    # for the whole batch at once. bf16 runs the forward's matmuls in bfloat16 (the rest stays fp32), the statistics
-    # that follow in fp32
-    rows = 2048 if obs.device.type == "cpu" else len(obs)
-    with torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
+    """s' from a random elite per sample (MBPO, MOPO), U(s, a) over the members held. -> s' [B, d], U [B]"""
+    rows = 2048 if obs.device.type == "cpu" else len(obs)  # CPU: chunks in cache
+    with torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):  # matmuls only; statistics in fp32
         chunks = [model(o, a) for o, a in zip(obs.split(rows), act.split(rows))]
     mean, logvar = (torch.cat(x, dim=1).float() for x in zip(*chunks))
     std = torch.exp(0.5 * logvar)  # mean, std: [E, B, obs_dim]
     samples = obs + mean + std * torch.randn_like(mean)
     member = model.elites[torch.randint(len(model.elites), (len(obs),), device=obs.device)]
     next_obs = samples[member, torch.arange(len(obs), device=obs.device)]
-    # U >= 0 enters SAC's reward as r - lambda * U (sac_batch); the paper writes U = -max_i ||Sigma_i||_F, added in
-    # eq. 2b. max-std is MOPO's code: the l2 norm of sigma (for a diagonal Sigma, ||Sigma||_F would be ||sigma^2||_2)
-    if penalty == "max-std":  # MOPO: max_i ||sigma_i(s, a)||_2
+    # U >= 0, subtracted: r - lambda * U (sac_batch); the paper adds U = -max_i ||Sigma_i||_F in eq. 2b
+    if penalty == "max-std":  # MOPO's code: max_i ||sigma_i(s, a)||_2, of sigma, not Sigma
         uncertainty = std.norm(dim=-1).amax(0)
-    else:  # per state dim, the ensemble's total variance (aleatoric + across members, unbiased as Offline ML-IRL's)
+    else:  # per state dim, aleatoric + across-member variance (unbiased, as Offline ML-IRL's)
         variance = (std**2).mean(0) + samples.var(0)  # [B, obs_dim]
         uncertainty = variance.mean(-1) if penalty == "ensemble-var" else variance.sqrt().mean(-1)
     return next_obs, uncertainty
@@ -443,35 +401,26 @@ def model_step(model: GaussianEnsemble, obs: torch.Tensor, act: torch.Tensor, pe
 @torch.no_grad()
 def rollout(actor, model: GaussianEnsemble, start_obs: torch.Tensor, horizon: int, done_fn, penalty: str,
             bf16: bool = False) -> dict:
-    """Roll the stochastic policy `horizon` steps in the model from each start state. Returns [N, H, ...] tensors
-    and `mask` [N, H], true up to and including the step whose next state ends the branch."""
-    obs = start_obs
-    alive = torch.ones(len(obs), dtype=torch.bool, device=obs.device)
-    steps = []
+    """The policy `horizon` steps in the model from each start. -> [N, H, ...], `mask` true up to the ending step"""
+    obs, alive, steps = start_obs, torch.ones(len(start_obs), dtype=torch.bool, device=start_obs.device), []
     for _ in range(horizon):
-        with torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):  # the actor's matmuls too: 3x faster
+        with torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
             act, _ = actor.sample(obs)
         next_obs, uncertainty = model_step(model, obs, act, penalty, bf16)
         done = done_fn(next_obs)
         steps.append(dict(observations=obs, actions=act, next_observations=next_obs, dones=done, penalties=uncertainty,
                           mask=alive))
         alive = alive & ~done
-        obs = torch.where(alive[:, None], next_obs, obs)  # frozen after termination, so it cannot diverge
+        obs = torch.where(alive[:, None], next_obs, obs)  # frozen once ended, so it cannot diverge
     return {k: torch.stack([step[k] for step in steps], dim=1) for k in steps[0]}
 
 
 class ModelBuffer:
-    """Ring buffer of model transitions, sized for `model_retain_iterations` iterations of full-length rollouts (where
-    branches terminate early, it holds rows of more, older iterations: as MBPO's and MOPO's buffers)."""
+    """Ring buffer of model transitions, sized for --model-retain-iterations of full-length rollouts (MBPO, MOPO)."""
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device):
-        self.data = dict(
-            observations=torch.zeros(capacity, obs_dim, device=device),
-            actions=torch.zeros(capacity, act_dim, device=device),
-            next_observations=torch.zeros(capacity, obs_dim, device=device),
-            dones=torch.zeros(capacity, device=device),
-            penalties=torch.zeros(capacity, device=device),  # U(s, a); sac_batch applies lambda
-        )
+        shapes = dict(observations=(obs_dim,), actions=(act_dim,), next_observations=(obs_dim,), dones=(), penalties=())
+        self.data = {k: torch.zeros(capacity, *shape, device=device) for k, shape in shapes.items()}  # penalties: U
         self.capacity, self.position, self.size = capacity, 0, 0
 
     def add(self, transitions: dict) -> None:
@@ -490,15 +439,12 @@ class ModelBuffer:
 class Actor(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int = 256):
         super().__init__()
-        self.trunk = nn.Sequential(
-            Linear(obs_dim, hidden_dim), nn.ReLU(), Linear(hidden_dim, hidden_dim), nn.ReLU(),
-            Linear(hidden_dim, hidden_dim), nn.ReLU(),
-        )
-        self.mean = Linear(hidden_dim, act_dim)
-        self.log_std = Linear(hidden_dim, act_dim)
+        self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim),
+                                   nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU())
+        self.mean, self.log_std = nn.Linear(hidden_dim, act_dim), nn.Linear(hidden_dim, act_dim)
 
     def forward(self, obs: torch.Tensor):
-        h = self.trunk(obs)  # (in bf16 under --bf16-rollouts' autocast; the heads' outputs are fp32 either way)
+        h = self.trunk(obs)  # bf16 under --bf16-rollouts; the outputs fp32
         return self.mean(h).float(), self.log_std(h).float().clamp(-20, 2)
 
     def sample(self, obs: torch.Tensor):
@@ -528,9 +474,8 @@ class TwinQ(nn.Module):
         return self.layers[-1](x).squeeze(-1)
 
 
-def sac_batch(dataset: dict, buffer: ModelBuffer, reward_net, batch_size: int, num_real: int, penalty_coef: float) -> dict:
-    """`num_real` dataset transitions and the rest from the model buffer, labelled r(s, a) - lambda * U(s, a) by the
-    current reward net. The dataset's transitions are real: no penalty, and their stored rewards are never read."""
+def sac_batch(dataset: dict, buffer: ModelBuffer, reward_net, batch_size: int, num_real: int, penalty_coef: float):
+    """`num_real` rows of D (real: no penalty) and model rows, labelled r(s, a) - lambda * U(s, a) by the reward net."""
     device = buffer.data["dones"].device
     real = torch.randint(len(dataset["observations"]), (num_real,), device=device)
     fake = buffer.sample(batch_size - num_real)
@@ -538,19 +483,19 @@ def sac_batch(dataset: dict, buffer: ModelBuffer, reward_net, batch_size: int, n
     batch["dones"] = torch.cat([dataset["terminals"][real].float(), fake["dones"]])
     with torch.no_grad():
         penalties = torch.cat([torch.zeros(num_real, device=device), fake["penalties"]])
-        batch["rewards"] = reward_net(torch.cat([batch["observations"], batch["actions"]], -1)) - penalty_coef * penalties
+        rewards = reward_net(torch.cat([batch["observations"], batch["actions"]], -1))
+        batch["rewards"] = rewards - penalty_coef * penalties
     return batch
 
 
 def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_optimizer, alpha_optimizer, args,
                target_entropy):
-    """One SAC step on a batch whose `rewards` are already labelled. Returns losses as tensors (no host sync)."""
+    """One SAC step on a labelled batch. -> losses as tensors (no host sync)"""
     alpha = log_alpha.exp().detach()
     with torch.no_grad():
         next_act, next_log_prob = actor.sample(batch["next_observations"])
         next_q = qf_target(batch["next_observations"], next_act).min(0).values - alpha * next_log_prob
-        # a terminal transition's target ends at its reward: `where`, not (1 - done) * next_q, since 0 * NaN is NaN and
-        # a diverged model's step ends in a non-finite (or vast) next state
+        # `where`, not (1 - done) * next_q: 0 * NaN is NaN
         target_q = batch["rewards"] + args.gamma * torch.where(batch["dones"].bool(), 0.0, next_q)
     q = qf(batch["observations"], batch["actions"])  # [2, B]
     qf_loss = ((q - target_q) ** 2).mean(1).sum()
@@ -559,7 +504,7 @@ def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_
     q_optimizer.step()
 
     act, log_prob = actor.sample(batch["observations"])
-    qf.requires_grad_(False)  # the actor's loss needs no critic gradients: skip computing them
+    qf.requires_grad_(False)  # the actor's loss needs no critic gradients
     actor_loss = (alpha * log_prob - qf(batch["observations"], act).min(0).values).mean()
     actor_optimizer.zero_grad()
     actor_loss.backward()
@@ -570,50 +515,44 @@ def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_
     alpha_optimizer.zero_grad()
     alpha_loss.backward()
     alpha_optimizer.step()
-
-    with torch.no_grad():  # one call for all tensors: one kernel on CUDA, the same lerp_ per tensor on CPU
+    with torch.no_grad():  # one kernel on CUDA
         torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
     return dict(qf_loss=qf_loss.detach(), actor_loss=actor_loss.detach(), alpha_loss=alpha_loss.detach(),
                 alpha=alpha, qf_values=q.detach().mean(), entropy=-log_prob.detach().mean())
 
 
 def capture_cuda_graph(fn):
-    """A CUDA graph of fn's kernels, to replay without their launch costs. fn first runs once for real, on a side
-    stream (the warm-up capturing needs: lazy initializations must not happen inside a capture); the capture, on the
-    same stream, then records without computing. fn returns a dict of tensors.
-    -> (graph, fn's outputs, which each replay rewrites)"""
+    """A CUDA graph of fn, replayed without launch costs: fn runs once on a side stream (so that nothing initializes
+    inside the capture), then is captured there. -> (graph, fn's dict of tensors, which each replay rewrites)"""
     side_stream = torch.cuda.Stream()
     side_stream.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(side_stream), warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "This instance was constructed with capturable=True")  # (uncaptured by design)
+        warnings.filterwarnings("ignore", "This instance was constructed with capturable=True")  # uncaptured on purpose
         warm_up = fn()
     torch.cuda.current_stream().wait_stream(side_stream)
     graph = torch.cuda.CUDAGraph()
     with torch.cuda.graph(graph, stream=side_stream):
         outputs = fn()
-    for k, v in outputs.items():  # the capture computed nothing: until the first replay, they hold the warm-up's
+    for k, v in outputs.items():  # the capture computed nothing
         v.copy_(warm_up[k])
     return graph, outputs
 
 
 # ---- the reward (the upper level) ----
 class RewardNet(nn.Module):
-    """r(s, a): Linear 256 -> BatchNorm -> ReLU -> Linear 256 -> ReLU -> Linear 1, clamped to [-10, 10] (section 4)."""
+    """r(s, a): Linear 256, BatchNorm, ReLU, Linear 256, ReLU, Linear 1, clamped to [-10, 10] (section 4)."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int = 256):
         super().__init__()
-        self.net = nn.Sequential(
-            Linear(obs_dim + act_dim, hidden_dim), nn.BatchNorm1d(hidden_dim), nn.ReLU(),
-            Linear(hidden_dim, hidden_dim), nn.ReLU(), Linear(hidden_dim, 1),
-        )
+        self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden_dim), nn.BatchNorm1d(hidden_dim), nn.ReLU(),
+                                 nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, 1))
 
     def forward(self, sa: torch.Tensor) -> torch.Tensor:  # [B, obs_dim + act_dim] -> [B]
         return self.net(sa).squeeze(-1).clamp(-10, 10)
 
 
 # ---- reward loss: ranking with mixup rankings and exp-beta targets (eq. 5, 6) ----
-# a regression with a minimum: a PAL update fits it up to 50 steps, stopping early on the held-out loss
-PAL_REWARD_STEPS = 50
+PAL_REWARD_STEPS = 50  # a regression with a minimum: PAL fits it, with early stopping
 
 
 def mixup(agent: torch.Tensor, expert: torch.Tensor, lam) -> torch.Tensor:
@@ -622,21 +561,18 @@ def mixup(agent: torch.Tensor, expert: torch.Tensor, lam) -> torch.Tensor:
 
 
 def rank_targets(num_levels: int, k: float, beta: float) -> torch.Tensor:
-    """exp-beta targets k(alpha) = k (exp(beta alpha) - 1) / (exp(beta) - 1) at the expert's shares
-    alpha = 1 - lambda = 0, 1/(n-1), ..., 1: first 0 (the agent), last k (the expert); linear at beta = 0."""
+    """exp-beta targets k (e^(beta alpha) - 1) / (e^beta - 1) at the expert's shares alpha = 1 - lambda = 0 .. 1."""
     alpha = torch.linspace(0, 1, num_levels, dtype=torch.float64)
     targets = k * alpha if beta == 0 else k * torch.expm1(beta * alpha) / np.expm1(beta)
     return targets.float()
 
 
 def ranking_loss(reward_net: RewardNet, agent_sa, agent_mask, expert_sa, expert_mask, args) -> tuple:
-    """Eq. 6: the mean over the levels agent < mixes < expert of E[(r(s, a) - k_i)^2]. A mix pairs each agent step
-    with the expert's step at the same time from the same initial state (where both are real). One forward pass
-    for all levels, so that batch norm sees them together and cannot normalize the gaps away.
-    sa [N, H, d], mask [N, H] -> (loss, agent rewards, expert rewards)"""
+    """Eq. 6: the mean over levels agent < mixes < expert of E[(r(s, a) - k_i)^2], a mix of steps at the same time
+    from the same start; one forward pass, so batch norm keeps the gaps. -> (loss, agent rewards, expert rewards)"""
     pair = agent_mask & expert_mask
-    # lambda_p, the agent's share, falls from level to level; 1 - lambda_p is rank_targets' alpha, so mix p regresses
-    # to targets[p] (section 3.2.1's formula and example; its labels lambda_0 = 0 for rho^A, 1 for rho^E, run the other way)
+    # lambda_p, the agent's share, falls level by level: mix p regresses to targets[p] (section 3.2.1's formula and
+    # example; its labels lambda_0 = 0 for rho^A, 1 for rho^E, run the other way)
     lam = 1 - torch.linspace(0, 1, args.rank_levels, device=agent_sa.device)[1:-1, None, None]  # [levels - 2, 1, 1]
     mixes = mixup(agent_sa[pair], expert_sa[pair], lam)  # [levels - 2, pairs, d]
     agent, expert = agent_sa[agent_mask], expert_sa[expert_mask]
@@ -661,13 +597,12 @@ def reward_loss(reward_net: RewardNet, agent_sa, agent_mask, expert_sa, expert_m
 
 def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps: int,
                   patience: Optional[int], args) -> dict:
-    """`steps` gradient steps on the reward loss. With a `patience` (PAL), a random fifth of the time steps is
-    held out and the update stops once its loss, measured as the policy will see the reward (eval mode), has
-    not fallen for `patience` steps."""
-    holdout = torch.zeros_like(agent_mask)  # [N, H]; nothing held out: fit on all steps, take all `steps`
-    if patience:  # PAL: hold out a random fifth of the time steps
+    """Alg. 1 line 10: `steps` gradient steps on the reward loss; with a `patience` (PAL), until the loss of a
+    held-out fifth (in eval mode, as the policy sees r) stops falling."""
+    holdout = torch.zeros_like(agent_mask)  # [N, H]; none: fit on all, take all `steps`
+    if patience:
         holdout = torch.rand(agent_mask.shape, device=agent_mask.device) < 0.2
-        if not (agent_mask & expert_mask & holdout).any():  # too short to hold a pair out; an empty loss is NaN
+        if not (agent_mask & expert_mask & holdout).any():  # no pair held out: its loss would be NaN
             holdout, patience = torch.zeros_like(agent_mask), None
     best, since_best = float("inf"), 0
     for step in range(1, steps + 1):
@@ -691,11 +626,8 @@ def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa,
 
 # ---- evaluation in the real env (never used for training) ----
 def evaluate(actor: Actor, env_id: str, episodes: int, seed: int) -> tuple:
-    """Returns and lengths of `episodes` deterministic episodes (tanh of the mean action), episode i reset with
-    seed + i. -> (returns, lengths), arrays of [episodes]"""
-    # on a CPU copy: one observation per env step is too little work to pay a GPU's round trip each step, and a
-    # policy trained on a GPU then scores exactly as its checkpoint does on a CPU
-    actor = copy.deepcopy(actor).cpu()
+    """Returns and lengths of deterministic episodes, episode i reset with seed + i."""
+    actor = copy.deepcopy(actor).cpu()  # one observation a step: too little for a GPU
     env = gym.make(env_id)
     returns, lengths = np.zeros(episodes), np.zeros(episodes, dtype=np.int64)
     for i in range(episodes):
@@ -718,28 +650,23 @@ def normalized_score(env: str, returns):
     return 100 * (np.asarray(returns) - low) / (high - low)
 
 
+# ---- the run: progress and checkpoints ----
 def write_csv(path: str, rows: list) -> None:
-    """Rewrite the whole file under a temporary name, then rename: a crash never leaves a torn file."""
+    """Rewritten under a temporary name, then renamed: a crash never leaves a torn file."""
     with open(path + ".tmp", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[-1]), restval="")  # rows from an older checkpoint may lack a column
+        writer = csv.DictWriter(f, fieldnames=list(rows[-1]), restval="")  # old rows may lack new columns
         writer.writeheader()
         writer.writerows(rows)
     os.replace(path + ".tmp", path)
 
 
-# what a resumed run must share with the original: its data, seed and game, its world model, and the shapes of the
-# model buffer and RAL's rollout history that the checkpoint restores (--iterations may grow, to extend a run)
+# what a resumed run shares with the original (--iterations may grow)
 RUN_IDENTITY = ("env", "dataset", "dataset_path", "expert_dataset_path", "num_expert_trajs", "seed", "leader",
                 "world_model_path", "rollout_batch_size", "rollout_length", "model_retain_iterations", "reward_horizon")
 
 
-def save_checkpoint(path: str, state: dict) -> None:
-    torch.save(state, path + ".tmp")  # a crash while writing leaves the previous checkpoint intact
-    os.replace(path + ".tmp", path)
-
-
 def load_checkpoint(path: str, args: Args) -> dict:
-    """The checkpoint of the run being resumed, after checking it is the same run: the variant and RUN_IDENTITY."""
+    """The checkpoint of the run resumed, if the same run (variant, RUN_IDENTITY)."""
     if not os.path.isfile(path):
         raise SystemExit(f"error: --resume: no checkpoint at {path}")
     checkpoint = torch.load(path, map_location="cpu", weights_only=False)  # our own file: it holds RNG states
@@ -753,50 +680,85 @@ def load_checkpoint(path: str, args: Args) -> dict:
     return checkpoint
 
 
+def save_run(path: str, modules: dict, log_alpha, buffer: ModelBuffer, device, **state) -> None:
+    """All the next iteration depends on, RNG states too, so a resumed run goes on as the unbroken one; renamed into
+    place, so a crash leaves the previous checkpoint."""
+    rng = dict(torch=torch.get_rng_state(), numpy=np.random.get_state(), random=random.getstate(),
+               cuda=torch.cuda.get_rng_state() if device.type == "cuda" else None)
+    torch.save(dict(**{name: module.state_dict() for name, module in modules.items()}, log_alpha=log_alpha.detach(),
+                    **state, model_buffer={k: v[: buffer.size] for k, v in buffer.data.items()},
+                    model_buffer_position=buffer.position, rng=rng, variant=os.path.basename(__file__)), path + ".tmp")
+    os.replace(path + ".tmp", path)
+
+
+def restore_run(checkpoint: dict, modules: dict, log_alpha, buffer: ModelBuffer, device) -> tuple:
+    """save_run's state back in place. -> (RAL's rollout history, the last reward update's figures) on `device`"""
+    for name, module in modules.items():
+        module.load_state_dict(checkpoint[name])
+    with torch.no_grad():
+        log_alpha.copy_(checkpoint["log_alpha"])
+    for k, v in checkpoint["model_buffer"].items():
+        buffer.data[k][: len(v)] = v.to(device)
+    buffer.position, buffer.size = checkpoint["model_buffer_position"], len(checkpoint["model_buffer"]["dones"])
+    torch.set_rng_state(checkpoint["rng"]["torch"])
+    np.random.set_state(checkpoint["rng"]["numpy"])
+    random.setstate(checkpoint["rng"]["random"])
+    if device.type == "cuda":
+        torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
+    agent_history = [(sa.to(device), mask.to(device)) for sa, mask in checkpoint["agent_history"]]
+    return agent_history, {k: v.to(device) if torch.is_tensor(v) else v for k, v in checkpoint["reward_info"].items()}
+
+
+def defaults_help() -> str:
+    """The top of --help: the defaults resolve() fills in."""
+    tasks = "\n".join(f"  {env} {data}: {h}, {lam}, {u}" for (env, data), (h, lam, u) in sorted(TASK_DEFAULTS.items()))
+    return (f"{__doc__.splitlines()[0]}\n\nper task: --rollout-length, --penalty-coef, --penalty\n{tasks}\n"
+            f"--reward-steps {PAL_REWARD_STEPS} with --leader pal, {RAL_REWARD_STEPS} with ral\n"
+            f"--eval-env-id: the --env's, {', '.join(ENV_IDS.values())}")
+
+
+def train_world_model(args: Args, path: str, dataset_path: str) -> None:
+    """Alg. 1 line 2, when there is no world model yet: world_model.py on this run's data and seed."""
+    print(f"no world model at {path}: training one with world_model.py first")
+    command = [sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), "world_model.py"),
+               "--env", args.env, "--dataset", args.dataset, "--data-dir", args.data_dir, "--seed", str(args.seed),
+               "--save-path", path, "--output-dir", args.output_dir, "--cuda" if args.cuda else "--no-cuda"]
+    command += ["--dataset-path", dataset_path] if args.dataset_path else []
+    command += ["--max-epochs", str(args.world_model_max_epochs)] if args.world_model_max_epochs else []
+    if subprocess.run(command).returncode != 0:
+        raise SystemExit(f"error: world_model.py failed, so there is no world model at {path}")
+
+
+def stop_on_signals() -> list:
+    """SIGINT / SIGTERM: finish the iteration, checkpoint, exit; a second one kills. -> the signals received"""
+    requests = []
+
+    def request_stop(signum, frame):
+        requests.append(signal.Signals(signum).name)
+        signal.signal(signum, signal.SIG_DFL)
+        print(f"{requests[-1]}: stopping after this iteration (send it again to kill at once)", flush=True)
+
+    signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
+    return requests
+
+
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    default_h, default_coef, default_penalty = TASK_DEFAULTS[(args.env, args.dataset)]
-    args.rollout_length = default_h if args.rollout_length is None else args.rollout_length
-    args.penalty_coef = default_coef if args.penalty_coef is None else args.penalty_coef
-    args.penalty = args.penalty or default_penalty
-    args.reward_steps = ((PAL_REWARD_STEPS if args.leader == "pal" else RAL_REWARD_STEPS) if args.reward_steps is None
-                         else args.reward_steps)
-    args.eval_env_id = args.eval_env_id or ENV_IDS[args.env]
-    if args.rank_levels < 2:
-        raise SystemExit(f"error: --rank-levels {args.rank_levels}: need at least 2 levels, the agent's and the expert's")
-    for flag in ("num_expert_trajs", "rollout_batch_size", "rollout_length", "model_retain_iterations", "iterations",
-                 "policy_steps", "batch_size", "reward_horizon", "reward_every", "reward_steps", "eval_every",
-                 "eval_episodes", "save_every"):
-        if getattr(args, flag) < 1:
-            raise SystemExit(f"error: --{flag.replace('_', '-')} {getattr(args, flag)}: must be at least 1")
-    if args.reward_patience < 0:
-        raise SystemExit(f"error: --reward-patience {args.reward_patience}: must be at least 0 (0: no early stopping)")
-    for flag in ("real_ratio", "expert_start_ratio"):
-        if not 0 <= getattr(args, flag) < 1:
-            raise SystemExit(f"error: --{flag.replace('_', '-')} {getattr(args, flag)}: must be in [0, 1)")
+    args = resolve(tyro.cli(Args, description=defaults_help()))
     run_name = f"{args.env}-{args.dataset}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = args.resume or os.path.join(args.output_dir, run_name)
     checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
     checkpoint = load_checkpoint(checkpoint_path, args) if args.resume else None
-    writer = SummaryWriter(run_dir)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+    writer, flags = SummaryWriter(run_dir), asdict(args)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in flags.items()))
     with open(os.path.join(run_dir, "args.json.tmp"), "w") as f:
-        json.dump(asdict(args), f, indent=2)
+        json.dump(flags, f, indent=2)
     os.replace(os.path.join(run_dir, "args.json.tmp"), os.path.join(run_dir, "args.json"))
 
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    ONEDNN_GEMMS = args.onednn and device.type == "cpu"
-    if args.cuda_graph_updates < 0 or (args.cuda_graph_updates > 0 and device.type != "cuda"):
-        raise SystemExit(f"error: --cuda-graph-updates {args.cuda_graph_updates}: needs a CUDA device and a count >= 1 "
-                         "(0 runs SAC eagerly)")
-    if args.cuda_graph_updates and args.policy_steps % args.cuda_graph_updates:
-        raise SystemExit(f"error: --cuda-graph-updates {args.cuda_graph_updates} must divide "
-                         f"--policy-steps {args.policy_steps}")
-    if ONEDNN_GEMMS and not (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")):
-        raise SystemExit("error: --onednn: this PyTorch build has no oneDNN linear op; run without --onednn")
 
     # data D (s, a, s') and expert demonstrations tau_E; no rewards
     env_id = ENV_IDS[args.env]
@@ -810,17 +772,11 @@ if __name__ == "__main__":
     print(f"data {dataset_path}: {len(dataset['observations'])} transitions; expert {expert_path}: "
           f"{args.num_expert_trajs} trajectories, {expert_mask.sum().item()} steps used")
 
-    # Alg. 1 line 2: the world model, trained first if there is none yet
-    world_model_path = args.world_model_path or os.path.join(args.output_dir, "world_models", f"{args.env}-{args.dataset}.pt")
+    # Alg. 1 lines 2-3: the world model (trained first if missing) and its penalty U
+    world_model_path = args.world_model_path or os.path.join(args.output_dir, "world_models",
+                                                             f"{args.env}-{args.dataset}.pt")
     if not os.path.exists(world_model_path):
-        print(f"no world model at {world_model_path}: training one with world_model.py first")
-        command = [sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), "world_model.py"),
-                   "--env", args.env, "--dataset", args.dataset, "--data-dir", args.data_dir, "--seed", str(args.seed),
-                   "--save-path", world_model_path, "--output-dir", args.output_dir, "--cuda" if args.cuda else "--no-cuda"]
-        command += ["--dataset-path", dataset_path] if args.dataset_path else []
-        command += ["--max-epochs", str(args.world_model_max_epochs)] if args.world_model_max_epochs else []
-        if subprocess.run(command).returncode != 0:
-            raise SystemExit(f"error: world_model.py failed, so there is no world model at {world_model_path}")
+        train_world_model(args, world_model_path, dataset_path)
     model = load_world_model(world_model_path, args.env, obs_dim, act_dim, device, dataset_path, args.penalty_members)
     done_fn = TERMINATION_FNS[args.env]
 
@@ -831,100 +787,73 @@ if __name__ == "__main__":
     qf_target.load_state_dict(qf.state_dict())
     log_alpha = torch.zeros(1, device=device, requires_grad=True)
     target_entropy = -args.target_entropy_scale * act_dim
-    # fused Adam: the same update in one kernel per optimizer (about 10% faster SAC steps on this CPU); capturable
-    # keeps its step counts on the GPU, as a CUDA graph needs
-    graphs = args.cuda_graph_updates > 0
+    graphs = args.cuda_graph_updates > 0  # capturable: step counts on the GPU, as a graph needs
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr, fused=True, capturable=graphs)
     q_optimizer = torch.optim.Adam(qf.parameters(), lr=args.q_lr, fused=True, capturable=graphs)
     alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True, capturable=graphs)
     reward_net = RewardNet(obs_dim, act_dim).to(device).eval()
     reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=args.reward_lr,
                                         weight_decay=args.reward_weight_decay, fused=True)
-    buffer = ModelBuffer(args.model_retain_iterations * args.rollout_batch_size * args.rollout_length,
-                         obs_dim, act_dim, device)
+    buffer = ModelBuffer(args.model_retain_iterations * args.rollout_batch_size * args.rollout_length, obs_dim,
+                         act_dim, device)
     num_real = int(args.batch_size * args.real_ratio)
     expert_states, num_expert_starts = expert_obs[expert_mask], int(args.rollout_batch_size * args.expert_start_ratio)
+    networks = dict(actor=actor, qf=qf, qf_target=qf_target, reward_net=reward_net)
+    modules = dict(**networks, actor_optimizer=actor_optimizer, q_optimizer=q_optimizer,
+                   alpha_optimizer=alpha_optimizer, reward_optimizer=reward_optimizer)
     agent_history = []  # RAL's reward learns from every agent rollout so far
     progress, start_time, sac_updates, first_iteration, last_saved = [], time.time(), 0, 1, None
-    networks = dict(actor=actor, qf=qf, qf_target=qf_target, reward_net=reward_net)
-    optimizers = dict(actor_optimizer=actor_optimizer, q_optimizer=q_optimizer, alpha_optimizer=alpha_optimizer,
-                      reward_optimizer=reward_optimizer)
-    if checkpoint is not None:  # everything the next iteration depends on, RNG states included, so it runs as unbroken
-        for name, module in {**networks, **optimizers}.items():
-            module.load_state_dict(checkpoint[name])
-        with torch.no_grad():
-            log_alpha.copy_(checkpoint["log_alpha"])
-        for k, v in checkpoint["model_buffer"].items():
-            buffer.data[k][: len(v)] = v.to(device)
-        buffer.position, buffer.size = checkpoint["model_buffer_position"], len(checkpoint["model_buffer"]["dones"])
-        agent_history = [(sa.to(device), mask.to(device)) for sa, mask in checkpoint["agent_history"]]
-        reward_info = {k: v.to(device) if torch.is_tensor(v) else v for k, v in checkpoint["reward_info"].items()}
-        progress, sac_updates, first_iteration = checkpoint["progress"], checkpoint["sac_updates"], checkpoint["iteration"] + 1
-        start_time, last_saved = time.time() - checkpoint["wall_time_s"], checkpoint["iteration"]
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        np.random.set_state(checkpoint["rng"]["numpy"])
-        random.setstate(checkpoint["rng"]["random"])
-        if device.type == "cuda":
-            torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
-        print(f"resumed {run_dir} after iteration {checkpoint['iteration']}")
-
-    stop_requests = []
-
-    def request_stop(signum, frame):
-        """Finish the iteration, checkpoint, exit; a second signal kills at once."""
-        stop_requests.append(signal.Signals(signum).name)
-        signal.signal(signum, signal.SIG_DFL)
-        print(f"{stop_requests[-1]}: stopping after this iteration (send it again to kill at once)", flush=True)
-
-    signal.signal(signal.SIGINT, request_stop)
-    signal.signal(signal.SIGTERM, request_stop)
+    if checkpoint is not None:
+        agent_history, reward_info = restore_run(checkpoint, modules, log_alpha, buffer, device)
+        progress, sac_updates, last_saved = checkpoint["progress"], checkpoint["sac_updates"], checkpoint["iteration"]
+        first_iteration, start_time = last_saved + 1, time.time() - checkpoint["wall_time_s"]
+        print(f"resumed {run_dir} after iteration {last_saved}")
+    stop_requests, sac_graph, graph_buffer_size = stop_on_signals(), None, None
 
     def policy_updates(num_updates: int) -> dict:
-        """num_updates SAC updates, each on a fresh batch; returns the last one's losses"""
+        """SAC updates, each on a fresh batch. -> the last one's losses"""
         for _ in range(num_updates):
             batch = sac_batch(dataset, buffer, reward_net, args.batch_size, num_real, args.penalty_coef)
             info = sac_update(batch, actor, qf, qf_target, log_alpha, actor_optimizer, q_optimizer, alpha_optimizer,
                               args, target_entropy)
         return info
 
-    sac_graph, graph_buffer_size = None, None
-    print(f"{run_name}: h {args.rollout_length}, {args.penalty} penalty x {args.penalty_coef}, leader {args.leader}, "
-          f"{args.reward_steps} reward steps every {args.reward_every} iterations; logs in {run_dir}")
+    print(f"{run_name}: h {args.rollout_length}, {args.penalty} x {args.penalty_coef}, {args.leader}; logs: {run_dir}")
 
     for iteration in range(first_iteration, args.iterations + 1):
         iteration_start = time.time()
-        # Alg. 1 lines 5-6, 10: agent trajectories tau_A of the current policy from the expert initial states, and
-        # the reward step on the rankings; done first so the reward answers the newest policy (PAL's follower)
+        # Alg. 1 lines 5-6, 10: tau_A from the expert's starts, and the reward step, which answers the newest policy
         if (iteration - 1) % args.reward_every == 0:
-            agent = rollout(actor, model, expert_obs[:, 0], args.reward_horizon, done_fn, args.penalty, args.bf16_rollouts)
-            agent_sa, agent_mask = torch.cat([agent["observations"], agent["actions"]], -1), agent["mask"]  # [N, H, d], [N, H]
-            if args.leader == "pal":  # follower: refit on the newest rollouts until the held-out loss stops falling
+            agent = rollout(actor, model, expert_obs[:, 0], args.reward_horizon, done_fn, args.penalty,
+                            args.bf16_rollouts)
+            agent_sa, agent_mask = torch.cat([agent["observations"], agent["actions"]], -1), agent["mask"]  # [N, H, d]
+            if args.leader == "pal":  # follower: refit on the newest rollouts
                 reward_info = update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask,
                                             args.reward_steps, args.reward_patience, args)
-            else:  # leader: a few small steps on rollouts drawn from all policies so far, each paired with its expert
+            else:  # leader: a few steps on all rollouts so far
                 agent_history.append((agent_sa, agent_mask))
-                history_sa, history_mask = (torch.cat(x) for x in zip(*agent_history))  # [updates so far * N, H, ...]
+                history_sa, history_mask = (torch.cat(x) for x in zip(*agent_history))  # [updates * N, H, ...]
                 agent_rows = torch.randint(len(history_sa), (len(expert_sa),), device=device)
-                expert_rows = agent_rows % len(expert_sa)  # history row j: update j // N's rollout from expert j % N's start
-                reward_info = update_reward(reward_net, reward_optimizer, history_sa[agent_rows], history_mask[agent_rows],
-                                            expert_sa[expert_rows], expert_mask[expert_rows], args.reward_steps, None, args)
+                expert_rows = agent_rows % len(expert_sa)  # history row j started from expert j % N
+                reward_info = update_reward(reward_net, reward_optimizer, history_sa[agent_rows],
+                                            history_mask[agent_rows], expert_sa[expert_rows], expert_mask[expert_rows],
+                                            args.reward_steps, None, args)
         reward_time = time.time() - iteration_start
 
-        # model rollouts, the data of Alg. 1 lines 8-9 (MOPO): branch from dataset states (and expert states, if asked),
-        # keeping each branch up to and including the step that ends it
+        # model rollouts, the data of Alg. 1 lines 8-9 (MOPO)
         phase_start = time.time()
-        start_rows = torch.randint(len(dataset["observations"]), (args.rollout_batch_size - num_expert_starts,), device=device)
-        starts = dataset["observations"][start_rows]
+        num_starts = args.rollout_batch_size - num_expert_starts
+        starts = dataset["observations"][torch.randint(len(dataset["observations"]), (num_starts,), device=device)]
         if num_expert_starts:
-            starts = torch.cat([starts, expert_states[torch.randint(len(expert_states), (num_expert_starts,), device=device)]])
+            rows = torch.randint(len(expert_states), (num_expert_starts,), device=device)
+            starts = torch.cat([starts, expert_states[rows]])
         branch = rollout(actor, model, starts, args.rollout_length, done_fn, args.penalty, args.bf16_rollouts)
-        buffer.add({k: v[branch["mask"]] for k, v in branch.items() if k != "mask"})  # [N, h, ...] -> [steps kept, ...]
+        buffer.add({k: v[branch["mask"]] for k, v in branch.items() if k != "mask"})  # [N, h, ...] -> [kept, ...]
         rollout_time = time.time() - phase_start
 
-        # Alg. 1 lines 8-9: SAC on r(s, a) - lambda * U(s, a), rewards labelled with the current reward net
+        # Alg. 1 lines 8-9: SAC on r(s, a) - lambda * U(s, a) of the current reward net
         phase_start = time.time()
-        if graphs:  # the same updates as replays of a graph of K; a graph has the buffer's size baked into its sampling,
-            # so while the buffer fills each new size gets a new capture, whose warm-up runs the first K updates
+        if graphs:  # a graph of K updates holds the buffer's size: a new size, a new capture
             replays = args.policy_steps // args.cuda_graph_updates
             if buffer.size != graph_buffer_size:
                 sac_graph = None  # frees the old graph's memory first
@@ -935,25 +864,25 @@ if __name__ == "__main__":
         else:
             sac_info = policy_updates(args.policy_steps)
         if device.type == "cuda":
-            torch.cuda.synchronize()  # so that the phase's time is the GPU's, not its launches'
+            torch.cuda.synchronize()  # the GPU's time, not its launches'
         sac_updates += args.policy_steps
         sac_time = time.time() - phase_start
 
-        # logging: the logged tensors come to the host here, together (the rollouts' boolean masks and PAL's held-out
-        # losses are an iteration's only other syncs)
+        # logging: the tensors come to the host together
         logged = {f"losses/{k}": v for k, v in sac_info.items()}
         logged.update({"losses/reward_loss": reward_info["reward_loss"], "reward/agent_mean": reward_info["agent_mean"],
                        "reward/expert_mean": reward_info["expert_mean"], "reward/steps": reward_info["steps"],
                        "model/penalty_mean": branch["penalties"][branch["mask"]].mean(),
                        "model/rollout_steps_mean": branch["mask"].float().sum(1).mean()})
         logged = {k: float(v) for k, v in logged.items()}
-        # a diverged loss or network stops the run before anything is saved, so the last checkpoint stays good
-        broken = [k for k, v in logged.items() if not np.isfinite(v)]
-        broken += [f"{name} parameters" for name, net in networks.items()
-                   if not torch.isfinite(torch.cat([p.flatten() for p in net.parameters()])).all()]
+        # a diverged run stops before it saves
+        broken = [k for k, v in logged.items() if not np.isfinite(v)] + [
+            f"{name} parameters" for name, net in networks.items()
+            if not torch.isfinite(torch.cat([p.flatten() for p in net.parameters()])).all()]
         if broken:
-            raise SystemExit(f"error: non-finite {', '.join(broken)} at iteration {iteration}; stopped. Last good checkpoint: "
-                             + (f"{checkpoint_path} (iteration {last_saved})" if last_saved else "none yet"))
+            last_good = f"{checkpoint_path} (iteration {last_saved})" if last_saved else "none yet"
+            raise SystemExit(f"error: non-finite {', '.join(broken)} at iteration {iteration}; stopped. Last good "
+                             f"checkpoint: {last_good}")
         logged.update({"charts/SPS": args.policy_steps / sac_time, "time/reward_s": reward_time,
                        "time/rollout_s": rollout_time, "time/sac_s": sac_time})
 
@@ -961,48 +890,36 @@ if __name__ == "__main__":
             phase_start = time.time()
             returns, lengths = evaluate(actor, args.eval_env_id, args.eval_episodes, args.seed)
             scores = normalized_score(args.env, returns)
-            # short episodes in an env that terminates show a policy that falls, whatever its return
+            # short episodes show a policy that falls, whatever its return
             logged.update({"eval/return": returns.mean(), "eval/normalized_score": scores.mean(),
                            "eval/episode_length": lengths.mean(), "time/eval_s": time.time() - phase_start})
-            progress.append(dict(iteration=iteration, sac_updates=sac_updates, wall_time_s=round(time.time() - start_time, 2),
-                                 eval_return=returns.mean(), eval_return_std=returns.std(), normalized_score=scores.mean(),
+            progress.append(dict(iteration=iteration, sac_updates=sac_updates,
+                                 wall_time_s=round(time.time() - start_time, 2), eval_return=returns.mean(),
+                                 eval_return_std=returns.std(), normalized_score=scores.mean(),
                                  normalized_score_std=scores.std(), episode_length=lengths.mean()))
             write_csv(os.path.join(run_dir, "progress.csv"), progress)
         for k, v in logged.items():
             writer.add_scalar(k, v, iteration)
-
-        seconds_per_iteration = (time.time() - start_time) / iteration
-        print(f"iter {iteration}/{args.iterations} | qf {logged['losses/qf_loss']:.3f} "
-              f"actor {logged['losses/actor_loss']:.2f} alpha {logged['losses/alpha']:.3f} | reward expert "
-              f"{logged['reward/expert_mean']:.2f} agent {logged['reward/agent_mean']:.2f} "
-              f"({reward_info['steps']} steps) | penalty {logged['model/penalty_mean']:.3f}"
-              + (f" | eval {logged['eval/return']:.0f} score {logged['eval/normalized_score']:.1f} "
-                 f"length {logged['eval/episode_length']:.0f}"
-                 if "eval/return" in logged else "")
-              + f" | {seconds_per_iteration:.1f} s/iter, "
-                f"{seconds_per_iteration * (args.iterations - iteration) / 60:.1f} min left",
-              flush=True)
+        seconds = (time.time() - start_time) / iteration
+        scored = f"score {scores.mean():.1f} | return {returns.mean():.0f} | " if "eval/return" in logged else ""
+        print(f"iter {iteration}/{args.iterations} | {scored}reward E {logged['reward/expert_mean']:.2f} A "
+              f"{logged['reward/agent_mean']:.2f} | alpha {logged['losses/alpha']:.3f} | {seconds:.1f} s/it | "
+              f"{seconds * (args.iterations - iteration) / 60:.0f} min left", flush=True)
 
         if stop_requests or iteration % args.save_every == 0 or iteration == args.iterations:
-            save_checkpoint(checkpoint_path, dict(
-                **{name: module.state_dict() for name, module in {**networks, **optimizers}.items()},
-                log_alpha=log_alpha.detach(), iteration=iteration, sac_updates=sac_updates, progress=progress,
-                wall_time_s=time.time() - start_time, reward_info=reward_info, agent_history=agent_history,
-                model_buffer={k: v[: buffer.size] for k, v in buffer.data.items()}, model_buffer_position=buffer.position,
-                rng=dict(torch=torch.get_rng_state(), numpy=np.random.get_state(), random=random.getstate(),
-                         cuda=torch.cuda.get_rng_state() if device.type == "cuda" else None),
-                args=asdict(args), variant=os.path.basename(__file__)))
+            save_run(checkpoint_path, modules, log_alpha, buffer, device, iteration=iteration, sac_updates=sac_updates,
+                     progress=progress, wall_time_s=time.time() - start_time, reward_info=reward_info,
+                     agent_history=agent_history, args=flags)
             last_saved = iteration
         if stop_requests:
-            command = " ".join([os.path.basename(__file__)]
-                               + [a for a in sys.argv[1:] if a != "--resume" and a != args.resume])
-            print(f"stopped by {stop_requests[0]} after iteration {iteration}; "
-                  f"resume with: python {command} --resume {run_dir}")
+            given = " ".join(a for a in sys.argv[1:] if a not in ("--resume", args.resume))
+            print(f"stopped by {stop_requests[0]} after iteration {iteration}; resume with: python "
+                  f"{os.path.basename(__file__)} {given} --resume {run_dir}")
             writer.close()
             sys.exit(0)
 
     writer.close()
     last = progress[-1]
-    print(f"final normalized score {last['normalized_score']:.1f} +- {last['normalized_score_std']:.1f} "
-          f"(return {last['eval_return']:.1f} +- {last['eval_return_std']:.1f}, {args.eval_episodes} episodes of "
+    print(f"final normalized score {last['normalized_score']:.1f} +- {last['normalized_score_std']:.1f} (return "
+          f"{last['eval_return']:.1f} +- {last['eval_return_std']:.1f}, {args.eval_episodes} episodes of "
           f"{last['episode_length']:.0f} steps on average); run in {run_dir}")

@@ -16,10 +16,9 @@ checkpoint this script writes; they run it as a subprocess when no checkpoint ex
 import os
 import random
 import time
-import urllib.error
 import urllib.request
 from dataclasses import asdict, dataclass
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import gymnasium as gym
 import h5py
@@ -30,6 +29,8 @@ import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
+PER_TASK = tyro.conf.arg(help_behavior_hint="(default: per task, above)")  # resolve() fills in the None
+
 
 @dataclass
 class Args:
@@ -39,12 +40,12 @@ class Args:
     dataset: Literal["random", "medium", "medium-replay", "medium-expert", "expert"] = "medium-replay"
     """the D4RL dataset the world model is trained on"""
     data_dir: str = os.environ.get("D4RL_DATASET_DIR", os.path.expanduser("~/.d4rl/datasets"))
-    """where D4RL files live (default $D4RL_DATASET_DIR, else ~/.d4rl/datasets); missing files are downloaded"""
+    """where D4RL files live; missing ones are downloaded"""
     dataset_path: Optional[str] = None
-    """read this D4RL-format hdf5 file or Minari main_data.hdf5 instead of the D4RL file in --data-dir"""
+    """this D4RL-format hdf5 or Minari main_data.hdf5 instead"""
     # world model
-    num_members: Optional[int] = None
-    """ensemble size E (default per task, MODEL_DEFAULTS: 7; hopper medium-expert 12, halfcheetah medium-replay 11, walker2d 8 / 13 / 12 on medium / medium-replay / medium-expert)"""
+    num_members: Annotated[Optional[int], PER_TASK] = None
+    """ensemble size E"""
     num_elites: int = 5
     """members with the lowest holdout MSE: they make the rollouts' next states (and, by default, U)"""
     hidden_dim: int = 200
@@ -62,14 +63,12 @@ class Args:
     """stop after this many epochs in which no member improves its holdout MSE by 1%"""
     max_epochs: Optional[int] = None
     """cap on training epochs (default: train until early stopping)"""
-    min_epochs: Optional[int] = None
-    """no early stop before this epoch; the first plateau before it lowers the learning rate once (default per task, MODEL_DEFAULTS: 350 on walker2d, else 0)"""
+    min_epochs: Annotated[Optional[int], PER_TASK] = None
+    """no early stop before this epoch; the first plateau before it lowers the learning rate once"""
     lr_drop: float = 0.3
     """factor of that one learning-rate drop"""
     input_clip: float = 10.0
     """standardized inputs are clipped to +-this, so far-off states do not blow up the members"""
-    onednn: bool = False
-    """the ensemble's fp32 GEMMs on oneDNN instead of MKL (CPU only): faster on AMD CPUs, where MKL runs at AVX2 speed, slower on Intel ones; same math up to rounding"""
     # run
     seed: int = 1
     """seed of random, numpy and torch"""
@@ -81,17 +80,24 @@ class Args:
     """checkpoint file (default {output_dir}/world_models/{env}-{dataset}.pt)"""
 
 
-# Offline ML-IRL's world models (args_yml/model_base_IRL/*.yml: num_models, min_model_epochs), (env, dataset) ->
-# (ensemble size, min epochs); pairs they do not list get 7 members and no minimum
+# (ensemble size, min epochs): Offline ML-IRL's world models (args_yml/model_base_IRL/*.yml: num_models,
+# min_model_epochs); pairs they do not list get 7 members and no minimum
 MODEL_DEFAULTS = {
     ("hopper", "medium"): (7, 0), ("hopper", "medium-replay"): (7, 0), ("hopper", "medium-expert"): (12, 0),
-    ("halfcheetah", "medium"): (7, 0), ("halfcheetah", "medium-replay"): (11, 0), ("halfcheetah", "medium-expert"): (7, 0),
-    ("walker2d", "medium"): (8, 350), ("walker2d", "medium-replay"): (13, 350), ("walker2d", "medium-expert"): (12, 350),
+    ("halfcheetah", "medium"): (7, 0), ("halfcheetah", "medium-replay"): (11, 0),
+    ("halfcheetah", "medium-expert"): (7, 0), ("walker2d", "medium"): (8, 350),
+    ("walker2d", "medium-replay"): (13, 350), ("walker2d", "medium-expert"): (12, 350),
 }
 
 
+def defaults_help() -> str:
+    """The top of --help: the defaults resolve() fills in."""
+    tasks = "\n".join(f"  {env} {data}: {e}, {epochs}" for (env, data), (e, epochs) in sorted(MODEL_DEFAULTS.items()))
+    return f"{__doc__.splitlines()[0]}\n\nper task: --num-members, --min-epochs\n{tasks}\n  other pairs: 7, 0"
+
+
 def resolve(args: Args) -> Args:
-    """Per-task defaults filled in, flags checked: the one place before training that does either."""
+    """Per-task defaults filled in and flags checked, before training."""
     num_members, min_epochs = MODEL_DEFAULTS.get((args.env, args.dataset), (7, 0))
     args.num_members = num_members if args.num_members is None else args.num_members
     args.min_epochs = min_epochs if args.min_epochs is None else args.min_epochs
@@ -107,42 +113,37 @@ D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{fil
 ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
 
 
-def d4rl_file_name(env: str, dataset: str) -> str:
-    return f"{env}_{dataset.replace('-', '_')}-v2.hdf5"
-
-
 def download(url: str, path: str) -> None:
-    """Download to a temporary name and rename when complete, so a broken download never looks finished."""
+    """Download under a temporary name, renamed when complete: a broken download never looks finished."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     partial = path + ".part"
     try:
         with urllib.request.urlopen(url, timeout=60) as response, open(partial, "wb") as f:
-            total, done = int(response.headers.get("Content-Length") or 0), 0
+            total = int(response.headers.get("Content-Length") or 0)
             while chunk := response.read(1 << 20):
                 f.write(chunk)
-                done += len(chunk)
-                print(f"\rdownloading {url}: {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
-        print()
-        if total and done != total:  # a connection closed early ends the read loop as if the file were complete
-            raise OSError(f"got {done} of {total} bytes")
+                print(f"\rdownloading {url}: {f.tell() / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
+            print()
+            if total and f.tell() != total:  # a connection closed early ends the loop too
+                raise OSError(f"got {f.tell()} of {total} bytes")
         os.replace(partial, path)
-    except (OSError, urllib.error.URLError) as e:
+    except OSError as e:  # urllib's errors are OSErrors
         if os.path.exists(partial):
             os.remove(partial)
         raise SystemExit(f"error: download of {url} failed ({e}); fetch it by hand and save it as {path}")
 
 
 def find_dataset(env: str, dataset: str, data_dir: str, dataset_path: Optional[str]) -> str:
-    if dataset_path is not None:
-        return dataset_path
-    path = os.path.join(data_dir, d4rl_file_name(env, dataset))
-    if not os.path.exists(path):
-        download(D4RL_URL.format(file_name=d4rl_file_name(env, dataset)), path)
+    """`dataset_path` if given, else D4RL's file in `data_dir`, downloaded if missing."""
+    file_name = f"{env}_{dataset.replace('-', '_')}-v2.hdf5"
+    path = os.path.join(data_dir, file_name) if dataset_path is None else dataset_path
+    if dataset_path is None and not os.path.exists(path):
+        download(D4RL_URL.format(file_name=file_name), path)
     return path
 
 
 def load_dataset(path: str, env_id: str) -> dict:
-    """Transitions (s, a, s') with terminals and timeouts, as float32 / bool numpy arrays of equal length."""
+    """Transitions (s, a, s'), terminals and timeouts, as float32 / bool numpy arrays."""
     if not os.path.isfile(path):
         raise SystemExit(f"error: {path}: no such file; pass --dataset-path or --data-dir")
     if not h5py.is_hdf5(path):
@@ -156,9 +157,8 @@ def load_dataset(path: str, env_id: str) -> dict:
             terminals, timeouts = f["terminals"][:].astype(bool), f["timeouts"][:].astype(bool)
             if "next_observations" in f:
                 next_obs = f["next_observations"][:]
-            else:  # the next row is s' only inside an episode: drop each episode's last step, whose s' is unknown
-                episode_end = terminals | timeouts
-                episode_end[-1] = True
+            else:  # the next row is s' only inside an episode
+                episode_end = np.append((terminals | timeouts)[:-1], True)
                 keep = ~episode_end
                 obs, actions, next_obs = obs[keep], actions[keep], np.concatenate([obs[1:], obs[-1:]])[keep]
                 terminals, timeouts = np.zeros(len(obs), bool), np.append(episode_end[1:], True)[keep]
@@ -179,55 +179,16 @@ def load_dataset(path: str, env_id: str) -> dict:
     env = gym.make(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     if obs.ndim != 2 or obs.shape[1] != obs_dim or next_obs.shape != obs.shape:
-        raise SystemExit(f"error: {path}: observations have shape {obs.shape}, {env_id} needs (N, {obs_dim}); check --env")
+        raise SystemExit(f"error: {path}: observations have shape {obs.shape}, {env_id} needs (N, {obs_dim}); "
+                         "check --env")
     if actions.ndim != 2 or actions.shape != (len(obs), act_dim):
         raise SystemExit(f"error: {path}: actions have shape {actions.shape}, {env_id} needs ({len(obs)}, {act_dim})")
     if len(terminals) != len(obs) or len(timeouts) != len(obs):
         raise SystemExit(f"error: {path}: terminals/timeouts do not have {len(obs)} rows like the observations")
     if not (np.isfinite(obs).all() and np.isfinite(next_obs).all() and np.isfinite(actions).all()):
         raise SystemExit(f"error: {path}: observations or actions contain NaN or inf")
-    return dict(
-        observations=obs.astype(np.float32),
-        actions=actions.astype(np.float32),
-        next_observations=next_obs.astype(np.float32),
-        terminals=terminals,
-        timeouts=timeouts,
-    )
-
-
-# ---- fp32 GEMMs on oneDNN (--onednn) ----
-# PyTorch runs fp32 matmuls on CPU through MKL, which on AMD CPUs runs at about the AVX2 rate even where they have
-# AVX-512: half the FLOP rate of oneDNN, the library PyTorch already uses for bf16 (scripts/benchmark_speed.py
-# measures both). On Intel CPUs MKL runs at full speed and the per-call cost of oneDNN makes it slower: there,
-# leave it off. --onednn sends the fp32 layers' GEMMs, forward and backward, to oneDNN: the same fp32 sums in
-# another order.
-ONEDNN_GEMMS = False  # set from --onednn
-
-
-def onednn_gemm(a: torch.Tensor, b: torch.Tensor, bias: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """a @ b.T (+ bias) in fp32 on oneDNN: a [M, K], b [N, K], strided views allowed"""
-    return torch.ops.mkldnn._linear_pointwise(a, b, bias, "none", [], "")
-
-
-class OneDNNLinear(torch.autograd.Function):
-    """F.linear(x, weight, bias) with its backward's two GEMMs, skipping the gradients nobody needs, as autograd does"""
-
-    @staticmethod
-    def forward(ctx, x, weight, bias):
-        ctx.save_for_backward(x, weight)
-        return onednn_gemm(x, weight, bias)
-
-    @staticmethod
-    def backward(ctx, grad):
-        x, weight = ctx.saved_tensors
-        need_x, need_weight, need_bias = ctx.needs_input_grad
-        return (onednn_gemm(grad, weight.t()) if need_x else None, onednn_gemm(grad.t(), x.t()) if need_weight else None,
-                grad.sum(0) if need_bias else None)
-
-
-def use_onednn(x: torch.Tensor) -> bool:
-    # bf16 autocast already runs on oneDNN, and CUDA has its own GEMMs
-    return ONEDNN_GEMMS and x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")
+    return dict(observations=obs.astype(np.float32), actions=actions.astype(np.float32),
+                next_observations=next_obs.astype(np.float32), terminals=terminals, timeouts=timeouts)
 
 
 # ---- the world model: E Gaussians in one vectorized module ----
@@ -241,8 +202,6 @@ class EnsembleLinear(nn.Module):
         self.bias = nn.Parameter(torch.empty(num_members, 1, out_dim).uniform_(-bound, bound))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [E, B, in] -> [E, B, out]
-        if use_onednn(x):  # one GEMM per member
-            return torch.stack([OneDNNLinear.apply(x_i, w.t(), b[0]) for x_i, w, b in zip(x, self.weight, self.bias)])
         return torch.baddbmm(self.bias, x, self.weight)
 
 
@@ -297,7 +256,8 @@ def holdout_mse(model: GaussianEnsemble, obs, act, delta, chunk: int = 16384) ->
     return torch.stack(errors).sum(0) / len(obs)
 
 
-def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, writer: Optional[SummaryWriter] = None) -> dict:
+def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device,
+                    writer: Optional[SummaryWriter] = None) -> dict:
     """Train until no member improves its holdout MSE by 1% for `patience` epochs (not before `min_epochs`: the first
     such plateau before it lowers the learning rate once, as Offline ML-IRL); keep each member's best weights."""
     obs = torch.as_tensor(data["observations"], device=device)
@@ -311,11 +271,12 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
     model.input_mean.copy_(inputs.mean(0))
     model.input_std.copy_(inputs.std(0).clamp_min(1e-6))
 
-    member_params = [p for layer in model.layers for p in (layer.weight, layer.bias)]  # each [E, ...]: member axis first
+    member_params = [p for layer in model.layers for p in (layer.weight, layer.bias)]  # each [E, ...]
     optimizer = torch.optim.Adam(
         [{"params": [layer.weight], "weight_decay": wd}
          for layer, wd in zip(model.layers, model.weight_decays(len(model.layers) - 1), strict=True)]
-        + [{"params": [layer.bias for layer in model.layers] + [model.max_logvar, model.min_logvar], "weight_decay": 0.0}],
+        + [{"params": [layer.bias for layer in model.layers] + [model.max_logvar, model.min_logvar],
+            "weight_decay": 0.0}],
         lr=args.learning_rate,
         fused=True,  # one kernel for all parameters
     )
@@ -328,7 +289,7 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device, wri
     start = time.time()
     while args.max_epochs is None or epoch < args.max_epochs:
         epoch += 1
-        order = bootstrap.gather(1, torch.argsort(torch.rand(num_members, len(train), device=device), dim=1))  # [E, N_train]
+        order = bootstrap.gather(1, torch.argsort(torch.rand(num_members, len(train), device=device), dim=1))
         total_nll = torch.zeros((), device=device)
         steps = max(1, len(train) // args.batch_size)
         for batch in order[:, : steps * args.batch_size].split(args.batch_size, dim=1):  # [E, B] indices
@@ -413,19 +374,17 @@ def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device) ->
 
 
 if __name__ == "__main__":
-    args = resolve(tyro.cli(Args))
+    args = resolve(tyro.cli(Args, description=defaults_help()))
     save_path = args.save_path or os.path.join(args.output_dir, "world_models", f"{args.env}-{args.dataset}.pt")
     run_name = f"world_model__{args.env}-{args.dataset}__{args.seed}__{int(time.time())}"
     writer = SummaryWriter(os.path.join(args.output_dir, run_name))
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+    flags = asdict(args)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in flags.items()))
 
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    ONEDNN_GEMMS = args.onednn and device.type == "cpu"
-    if ONEDNN_GEMMS and not (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")):
-        raise SystemExit("error: --onednn: this PyTorch build has no oneDNN linear op; run without --onednn")
 
     env_id = ENV_IDS[args.env]
     dataset_path = find_dataset(args.env, args.dataset, args.data_dir, args.dataset_path)
@@ -442,7 +401,7 @@ if __name__ == "__main__":
     save_world_model(save_path, model, config=config, env=args.env, env_id=env_id, dataset=args.dataset,
                      dataset_path=os.path.abspath(dataset_path), elites=model.elites.tolist(),
                      holdout_mse=result["holdout_mse"], holdout_target_variance=result["holdout_target_variance"],
-                     epochs=result["epochs"], args=asdict(args))
+                     epochs=result["epochs"], args=flags)
     writer.close()
     print(f"trained {result['epochs']} epochs in {(time.time() - start) / 60:.1f} min; elites {model.elites.tolist()} "
           f"holdout mse {np.mean(elite_mse):.5f} ({', '.join(f'{m:.5f}' for m in elite_mse)}), "

@@ -251,8 +251,8 @@ def pick_snapshots(steps: np.ndarray, returns: np.ndarray, learning_starts: int)
         return e, e, "warning: the first snapshot is the best one, so medium = expert; train longer"
     m = int(np.argmin(np.abs(returns[:e] - returns[e] / 3)))
     if steps[m] <= learning_starts:
-        return e, m, (f"warning: the medium snapshot (step {steps[m]}) is from before training began (--learning-starts "
-                      f"{learning_starts}): medium is an untrained policy; train longer")
+        return e, m, (f"warning: the medium snapshot (step {steps[m]}) is from before training began "
+                      f"(--learning-starts {learning_starts}): medium is an untrained policy; train longer")
     return e, m, None
 
 
@@ -331,7 +331,7 @@ if __name__ == "__main__":
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    # intra-op threads fighting another busy process for the cores were measured 40x slower than one thread
+    # intra-op threads fight any other busy process for the cores: one thread by default
     torch.set_num_threads(args.threads)
     env.action_space.seed(args.seed)
     eval_env.action_space.seed(args.seed + 1)

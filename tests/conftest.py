@@ -30,14 +30,6 @@ def load_script(name: str):
     return module
 
 
-def count_onednn_gemms(module, monkeypatch) -> list:
-    """Counts a script's oneDNN GEMMs (its `onednn_gemm` calls): the proof that --onednn's path ran, as the results
-    cannot be (on some CPUs, Intel's here, MKL and oneDNN sum some shapes bit for bit alike)."""
-    calls, gemm = [], module.onednn_gemm
-    monkeypatch.setattr(module, "onednn_gemm", lambda *a: calls.append(1) or gemm(*a))
-    return calls
-
-
 def collect_episodes(env_id: str, num_steps: int, seed: int, policy=None, max_episode_steps=None):
     """Episodes of a policy (default: uniform random), as lists of (obs, act, next_obs, reward, terminated, truncated)."""
     env = gym.make(env_id, max_episode_steps=max_episode_steps)

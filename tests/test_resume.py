@@ -188,7 +188,7 @@ def test_resume_checks_the_world_model_and_the_shapes_it_restores(tmp_path, name
     script = load_script(name)
     args = script.Args(world_model_path="wm.pt", rollout_length=5, reward_horizon=20, iterations=4)
     path = str(tmp_path / "checkpoint.pt")
-    script.save_checkpoint(path, dict(variant=f"{name}.py", args=asdict(args)))
+    torch.save(dict(variant=f"{name}.py", args=asdict(args)), path)
     assert script.load_checkpoint(path, replace(args, iterations=8))["args"]["iterations"] == 4
     for key, value, needle in [("world_model_path", "other.pt", "--world-model-path wm.pt, not other.pt"),
                                ("rollout_length", 6, "--rollout-length 5, not 6"), ("reward_horizon", 30, "--reward-horizon 20, not 30"),

@@ -210,7 +210,8 @@ def _args_class(tree):
 
 
 def test_flag_docstrings_are_single_lines():
-    # tyro prints a field docstring's line breaks as they are, so a wrapped docstring shows in --help broken mid-sentence
+    # tyro 1.0.17 keeps a field docstring's line breaks in --help (and re-wraps each source line on its own), so a
+    # docstring wrapped in the source shows ragged at any other terminal width: one line each, within 120 columns
     broken = []
     for path in SCRIPTS_WITH_ARGS:
         tree = ast.parse(open(os.path.join(ROOT, path)).read())
@@ -242,6 +243,8 @@ def _variant_parts(path, other):
     spans += [(n, n) for n in range(args.lineno, args.end_lineno + 1) if lines[n - 1].strip().startswith("#")]
     spans += [(n.lineno, n.end_lineno) for n in ast.walk(tree) if isinstance(n, ast.If)
               and any(isinstance(a, ast.Attribute) and a.attr in own_flags for a in ast.walk(n.test))]
+    spans += [(n.lineno, n.end_lineno) for n in ast.walk(tree) if isinstance(n, ast.Tuple)  # resolve()'s checks
+              and any(isinstance(a, ast.Attribute) and a.attr in own_flags for a in ast.walk(n))]
     allowed = {n for first, last in spans for n in range(first, last + 1)}
     return lines, allowed | {n for n, line in enumerate(lines, 1) if not line.strip()}
 
@@ -260,7 +263,7 @@ def test_variants_differ_only_in_the_reward_loss_and_its_flags():
 def test_variants_copy_world_models_data_and_model_code_unchanged():
     code = lambda obj: ast.dump(ast.parse(textwrap.dedent(inspect.getsource(obj))))  # comments aside
     wm = load_script("world_model")
-    shared = ["d4rl_file_name", "download", "find_dataset", "load_dataset", "EnsembleLinear", "OneDNNLinear", "use_onednn"]
+    shared = ["download", "find_dataset", "load_dataset", "EnsembleLinear"]
     for name in ("rankirl_ml", "rankirl_rank", "rankirl_ml_rank"):
         variant = load_script(name)
         for obj in shared:

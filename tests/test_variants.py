@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ONE_THREAD, ROOT, collect_episodes, count_onednn_gemms, load_script, write_d4rl
+from conftest import ONE_THREAD, ROOT, collect_episodes, load_script, write_d4rl
 
 VARIANTS = ["rankirl_ml", "rankirl_rank", "rankirl_ml_rank"]
 SMOKE = ["--iterations", "2", "--policy-steps", "10", "--rollout-batch-size", "128", "--eval-every", "1",
@@ -187,57 +187,6 @@ def random_sac_batch(n, dones=None):
                  rewards=torch.randn(n))
     batch["dones"] = (torch.rand(n) < 0.1).float() if dones is None else dones
     return batch
-
-
-def _sac_step(variant, onednn, monkeypatch):
-    monkeypatch.setattr(variant, "ONEDNN_GEMMS", onednn)
-    gemms = count_onednn_gemms(variant, monkeypatch)
-    torch.manual_seed(0)
-    actor, qf, qf_target = sac_networks(variant)
-    qf_target.load_state_dict(qf.state_dict())
-    log_alpha = torch.zeros(1, requires_grad=True)
-    optimizers = [torch.optim.Adam(m, lr=3e-4, fused=True) for m in (actor.parameters(), qf.parameters(), [log_alpha])]
-    batch = random_sac_batch(256)
-    losses = [variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, variant.Args(), -3.0) for _ in range(3)]
-    grads = [p.grad for p in list(actor.parameters()) + list(qf.parameters())]
-    assert (len(gemms) > 0) == onednn
-    return losses, grads, [p.detach().clone() for p in list(actor.parameters()) + list(qf.parameters())]
-
-
-def test_onednn_sac_updates_match_the_default_path(variant, monkeypatch):
-    """--onednn changes only which library sums the fp32 GEMMs: over three SAC updates from the same start, losses,
-    gradients and weights agree with the default (MKL) path to fp32 rounding (and the oneDNN path did run)."""
-    (loss_mkl, grad_mkl, param_mkl), (loss_dnn, grad_dnn, param_dnn) = (_sac_step(variant, flag, monkeypatch) for flag in (False, True))
-    for a, b in zip(loss_mkl, loss_dnn):
-        for key in a:
-            assert torch.allclose(a[key], b[key], rtol=1e-4, atol=1e-5), key
-    for a, b in zip(grad_mkl + param_mkl, grad_dnn + param_dnn):
-        assert a.shape == b.shape and (a - b).abs().max() <= 1e-4 * a.abs().max() + 1e-7
-
-
-def test_onednn_rollouts_and_reward_match_the_default_path(variant, world_model_file, hopper_file, monkeypatch):
-    """Under --onednn the same seeds give the same first model step (penalties, next states) to fp32 rounding, the
-    same terminations and, where the branches agree, the same rewards."""
-    data = variant.load_dataset(hopper_file, "Hopper-v4")
-    obs = torch.as_tensor(data["observations"][:3000])
-    model = variant.load_world_model(world_model_file, "hopper", 11, 3, torch.device("cpu"), hopper_file)
-    torch.manual_seed(0)
-    actor, reward_net = variant.Actor(11, 3), variant.RewardNet(11, 3).eval()
-    runs = {}
-    for onednn in (False, True):
-        monkeypatch.setattr(variant, "ONEDNN_GEMMS", onednn)
-        gemms = count_onednn_gemms(variant, monkeypatch)
-        torch.manual_seed(1)
-        run = variant.rollout(actor, model, obs, 5, variant.hopper_done, "max-std")
-        with torch.no_grad():
-            runs[onednn] = run, reward_net(torch.cat([run["observations"], run["actions"]], -1).flatten(0, 1))
-        assert (len(gemms) > 0) == onednn
-    (run_mkl, r_mkl), (run_dnn, r_dnn) = runs[False], runs[True]
-    assert torch.allclose(run_mkl["penalties"][:, 0], run_dnn["penalties"][:, 0], rtol=1e-4)
-    assert torch.allclose(run_mkl["next_observations"][:, 0], run_dnn["next_observations"][:, 0], rtol=1e-4, atol=1e-4)
-    assert (run_mkl["mask"] == run_dnn["mask"]).float().mean() > 0.99
-    same = (run_mkl["mask"] == run_dnn["mask"]).all(-1).repeat_interleave(5)
-    assert torch.allclose(r_mkl[same], r_dnn[same], rtol=1e-3, atol=1e-4)
 
 
 def test_reward_output_is_clamped(variant):
@@ -507,7 +456,7 @@ def read_progress(run_root):
 def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_file, hopper_expert_file, world_model_file):
     out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
                      "--world-model-path", world_model_file, "--leader", leader, "--output-dir", str(tmp_path), *SMOKE,
-                     *(["--expert-start-ratio", "0.5", "--penalty-members", "elites"] if leader == "ral" else ["--onednn"]))  # RAL's runs also branch from expert states
+                     *(["--expert-start-ratio", "0.5", "--penalty-members", "elites"] if leader == "ral" else []))  # RAL's runs also branch from expert states
     assert out.returncode == 0, out.stderr[-3000:]
     run_dir, rows = read_progress(tmp_path)
     assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["sac_updates"]) == 20
@@ -516,7 +465,7 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
     with open(os.path.join(run_dir, "args.json")) as f:
         saved = json.load(f)
-    assert saved["onednn"] == (leader == "pal") and saved["penalty_members"] == ("elites" if leader == "ral" else "all")
+    assert saved["penalty_members"] == ("elites" if leader == "ral" else "all")
     assert saved["leader"] == leader and saved["expert_start_ratio"] == (0.5 if leader == "ral" else 0.0) and saved["rollout_length"] == 43 and saved["penalty"] == "max-std"  # task defaults resolved
     assert saved["reward_steps"] == ({"rankirl_ml": 10}.get(variant.__name__, 50) if leader == "pal" else 5)  # the loss's schedule
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
@@ -722,7 +671,8 @@ def test_cuda_trained_actor_scores_as_its_cpu_twin(variant):
 
 def test_a_crash_while_saving_leaves_the_previous_files_intact(variant, tmp_path, monkeypatch):
     checkpoint, progress = str(tmp_path / "checkpoint.pt"), str(tmp_path / "progress.csv")
-    variant.save_checkpoint(checkpoint, {"iteration": 1})
+    run = ({}, torch.zeros(1), variant.ModelBuffer(4, 1, 1, "cpu"), torch.device("cpu"))  # modules, log alpha, ...
+    variant.save_run(checkpoint, *run, iteration=1)
     variant.write_csv(progress, [{"iteration": 1, "eval_return": 5.0}])
 
     def torn_save(state, path):  # half a file, then the process dies
@@ -731,8 +681,8 @@ def test_a_crash_while_saving_leaves_the_previous_files_intact(variant, tmp_path
 
     monkeypatch.setattr(variant.torch, "save", torn_save)
     with pytest.raises(KeyboardInterrupt):
-        variant.save_checkpoint(checkpoint, {"iteration": 2})
-    assert torch.load(checkpoint, weights_only=False) == {"iteration": 1}
+        variant.save_run(checkpoint, *run, iteration=2)
+    assert torch.load(checkpoint, weights_only=False)["iteration"] == 1
 
     class TornRow(dict):  # a row whose value fails to format halfway through the file
         def get(self, key, default=None):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ONE_THREAD, ROOT, collect_episodes, count_onednn_gemms, load_script, write_d4rl, write_minari
+from conftest import ONE_THREAD, ROOT, collect_episodes, load_script, write_d4rl, write_minari
 
 wm = load_script("world_model")
 
@@ -132,7 +132,7 @@ def test_malformed_tables_give_one_line_errors(tmp_path):
 def test_download_to_temporary_name_then_rename(tmp_path, hopper_file, monkeypatch):
     source = tmp_path / "mirror"
     source.mkdir()
-    name = wm.d4rl_file_name("hopper", "medium-replay")
+    name = "hopper_medium_replay-v2.hdf5"
     os.symlink(hopper_file, source / name)
     monkeypatch.setattr(wm, "D4RL_URL", f"file://{source}/{{file_name}}")
     renames, real_replace = [], os.replace
@@ -229,24 +229,6 @@ def test_every_parameter_is_trained_with_its_layer_decay(monkeypatch, hopper_fil
     assert wm.GaussianEnsemble.weight_decays(4) == [2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4]  # MBPO's, Offline ML-IRL's
 
 
-def test_onednn_gradients_match_the_default_path(monkeypatch):
-    """--onednn sends each member's GEMMs to oneDNN: the NLL and every gradient agree with baddbmm's to fp32 rounding."""
-    torch.manual_seed(0)
-    model = wm.GaussianEnsemble(11, 3, num_members=7)
-    obs, act, delta = torch.randn(7, 256, 11), torch.randn(7, 256, 3), 0.1 * torch.randn(7, 256, 11)
-    results = []
-    for onednn in (False, True):
-        monkeypatch.setattr(wm, "ONEDNN_GEMMS", onednn)
-        calls = count_onednn_gemms(wm, monkeypatch)
-        model.zero_grad()
-        loss = wm.gaussian_nll(model, obs, act, delta)
-        loss.backward()
-        results.append([loss.detach()] + [p.grad.clone() for p in model.parameters()])
-        assert (len(calls) > 0) == onednn
-    for a, b in zip(*results):
-        assert (a - b).abs().max() <= 1e-4 * a.abs().max() + 1e-7
-
-
 def test_fit_lowers_nll_and_beats_no_change_baseline(fitted):
     model, result = fitted
     assert result["train_nll"][-1] < result["train_nll"][0] - 1.0
@@ -326,34 +308,6 @@ def test_cli_end_to_end(tmp_path, hopper_file):
     assert len(checkpoint["holdout_mse"]) == 7 and len(checkpoint["elites"]) == 5
     events = [f for root, _, files in os.walk(tmp_path / "runs") for f in files if f.startswith("events.out.tfevents")]
     assert events
-
-
-COUNT_ONEDNN_GEMMS = """
-import atexit, runpy, sys, torch
-calls, op = [0], torch.ops.mkldnn._linear_pointwise
-torch.ops.mkldnn._linear_pointwise = lambda *a: calls.__setitem__(0, calls[0] + 1) or op(*a)
-atexit.register(lambda: print(f"oneDNN GEMMs: {calls[0]}", file=sys.stderr))
-sys.argv = sys.argv[1:]
-runpy.run_path(sys.argv[0], run_name="__main__")
-"""
-
-
-def test_cli_onednn_trains_like_the_default_path(tmp_path, hopper_file):
-    """One epoch from the same seed with --onednn ends at the default path's weights up to fp32 rounding, and its
-    holdout MSE within 1% member by member."""
-    mse, weights = {}, {}
-    for flags in ([], ["--onednn"]):
-        save = tmp_path / f"model{len(flags)}.pt"
-        out = subprocess.run([sys.executable, "-c", COUNT_ONEDNN_GEMMS, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(save),
-                              "--max-epochs", "1", "--no-cuda", "--output-dir", str(tmp_path / "runs"), *flags],
-                             cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
-        assert out.returncode == 0, out.stderr
-        checkpoint = torch.load(save, weights_only=True)
-        mse[len(flags)], weights[len(flags)] = np.array(checkpoint["holdout_mse"]), checkpoint["state_dict"]
-        assert checkpoint["args"]["onednn"] == bool(flags)
-        assert (int(out.stderr.split("oneDNN GEMMs: ")[1].split()[0]) > 0) == bool(flags)  # the oneDNN path ran, or did not
-    assert np.allclose(mse[0], mse[1], rtol=0.01)
-    assert all((weights[0][k] - weights[1][k]).abs().max() < 1e-4 for k in weights[0])
 
 
 def test_cli_bad_input_is_one_clean_line(tmp_path, hopper_file):
@@ -480,7 +434,7 @@ def test_a_last_row_without_an_end_flag_is_dropped_without_next_observations(tmp
 
 
 def test_find_dataset_uses_a_file_already_in_the_data_dir(tmp_path, hopper_file, monkeypatch):
-    name = wm.d4rl_file_name("hopper", "medium-replay")
+    name = "hopper_medium_replay-v2.hdf5"
     os.symlink(hopper_file, tmp_path / name)
 
     def no_download(url, path):
