@@ -129,7 +129,7 @@ class Args:
     cuda: bool = True
     """use CUDA when available"""
     cuda_graph_updates: int = 0
-    """on CUDA: SAC as replays of a graph of this many updates (dividing --policy-steps); 0: eager"""
+    """on CUDA: SAC as replays of a graph of K updates, K dividing --policy-steps, up to half; 10-50 pays; 0: eager"""
     output_dir: str = "runs"
     """runs are written to {output_dir}/{run_name}"""
     save_every: int = 25
@@ -174,8 +174,11 @@ def resolve(args: Args) -> Args:
     graphs, cuda = args.cuda_graph_updates, args.cuda and torch.cuda.is_available()
     errors += [error for failed, error in [
         (args.reward_patience < 0, f"{flag['reward_patience']}: must be at least 0 (0: no early stopping)"),
-        (graphs < 0 or (graphs > 0 and not cuda), f"{flag['cuda_graph_updates']}: needs CUDA and a count >= 1"),
+        (graphs < 0 or (graphs > 0 and not cuda),
+         f"{flag['cuda_graph_updates']}: needs a CUDA device and a count >= 1 (0: eager)"),
         (graphs > 0 and args.policy_steps % graphs, f"{flag['cuda_graph_updates']} must divide {flag['policy_steps']}"),
+        (graphs > args.policy_steps // 2, f"{flag['cuda_graph_updates']}: at most half of {flag['policy_steps']}: "
+                                          "an iteration that captures (while the buffer fills) must replay"),
         (args.rank_levels < 2, f"{flag['rank_levels']}: need at least 2 levels, the agent's and the expert's"),
     ] if failed]
     if errors:
@@ -183,7 +186,7 @@ def resolve(args: Args) -> Args:
     return args
 
 
-# ---- data: D4RL files (or Minari's), checked against the env; rewards never read ----
+# ---- data: D4RL files (or Minari's), checked against the env ----
 D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file_name}"
 ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
 D4RL_REF_SCORES = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0),
@@ -380,8 +383,8 @@ TERMINATION_FNS = {"hopper": hopper_done, "walker2d": walker2d_done, "halfcheeta
 # ---- the conservative MDP (eq. 2b): model steps with uncertainty U(s, a) ----
 @torch.no_grad()
 def model_step(model: GaussianEnsemble, obs: torch.Tensor, act: torch.Tensor, penalty: str, bf16: bool = False):
-    """s' from a random elite per sample (MBPO, MOPO), U(s, a) over the members held. -> s' [B, d], U [B]"""
-    rows = 2048 if obs.device.type == "cpu" else len(obs)  # CPU: chunks in cache
+    """s' from a random elite per sample (MBPO, MOPO), U(s, a) over all members held. -> s' [B, d], U [B]"""
+    rows = 2048 if obs.device.type == "cpu" else len(obs)  # chunks in cache
     with torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):  # matmuls only; statistics in fp32
         chunks = [model(o, a) for o, a in zip(obs.split(rows), act.split(rows))]
     mean, logvar = (torch.cat(x, dim=1).float() for x in zip(*chunks))
@@ -429,6 +432,13 @@ class ModelBuffer:
         for k, v in self.data.items():
             v[index] = transitions[k].to(v.dtype)
         self.position, self.size = (self.position + n) % self.capacity, min(self.size + n, self.capacity)
+
+    def add_rollout(self, rollout: dict) -> dict:
+        """A rollout's steps up to each branch's end, with one index (one host sync) for all its tensors. -> them"""
+        kept = rollout["mask"].flatten().nonzero().squeeze(1)
+        steps = {k: rollout[k].flatten(0, 1).index_select(0, kept) for k in self.data}  # [N, H, ...] -> [kept, ...]
+        self.add(steps)
+        return steps
 
     def sample(self, batch_size: int) -> dict:
         index = torch.randint(self.size, (batch_size,), device=self.data["dones"].device)
@@ -522,8 +532,8 @@ def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_
 
 
 def capture_cuda_graph(fn):
-    """A CUDA graph of fn, replayed without launch costs: fn runs once on a side stream (so that nothing initializes
-    inside the capture), then is captured there. -> (graph, fn's dict of tensors, which each replay rewrites)"""
+    """A CUDA graph of fn, replayed without launch costs: fn runs once on a side stream (nothing may initialize in
+    a capture), then is captured there. -> (graph, fn's dict of tensors, rewritten by each replay)"""
     side_stream = torch.cuda.Stream()
     side_stream.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(side_stream), warnings.catch_warnings():
@@ -567,18 +577,23 @@ def rank_targets(num_levels: int, k: float, beta: float) -> torch.Tensor:
     return targets.float()
 
 
-def ranking_loss(reward_net: RewardNet, agent_sa, agent_mask, expert_sa, expert_mask, args) -> tuple:
-    """Eq. 6: the mean over levels agent < mixes < expert of E[(r(s, a) - k_i)^2], a mix of steps at the same time
-    from the same start; one forward pass, so batch norm keeps the gaps. -> (loss, agent rewards, expert rewards)"""
+def reward_inputs(agent_sa, agent_mask, expert_sa, expert_mask, args) -> dict:
+    """The loss's inputs: sa [N, H, d], mask [N, H] -> agent, mixes (steps at one time, one start), expert, targets"""
     pair = agent_mask & expert_mask
     # lambda_p, the agent's share, falls level by level: mix p regresses to targets[p] (section 3.2.1's formula and
     # example; its labels lambda_0 = 0 for rho^A, 1 for rho^E, run the other way)
     lam = 1 - torch.linspace(0, 1, args.rank_levels, device=agent_sa.device)[1:-1, None, None]  # [levels - 2, 1, 1]
     mixes = mixup(agent_sa[pair], expert_sa[pair], lam)  # [levels - 2, pairs, d]
-    agent, expert = agent_sa[agent_mask], expert_sa[expert_mask]
+    targets = rank_targets(args.rank_levels, args.rank_k, args.rank_beta).to(agent_sa.device)
+    return dict(agent=agent_sa[agent_mask], mixes=mixes, expert=expert_sa[expert_mask], targets=targets)
+
+
+def ranking_loss(reward_net: RewardNet, inputs: dict) -> tuple:
+    """Eq. 6: the mean over levels agent < mixes < expert of E[(r(s, a) - k_i)^2]; one forward pass, so that batch
+    norm keeps the gaps. -> (loss, agent rewards, expert rewards)"""
+    agent, mixes, expert, targets = inputs["agent"], inputs["mixes"], inputs["expert"], inputs["targets"]
     rewards = reward_net(torch.cat([agent, mixes.flatten(0, 1), expert]))
     r_agent, r_mixes, r_expert = rewards.split([len(agent), mixes.shape[0] * mixes.shape[1], len(expert)])
-    targets = rank_targets(args.rank_levels, args.rank_k, args.rank_beta).to(agent_sa.device)
     mix_losses = ((r_mixes.view(mixes.shape[:2]) - targets[1:-1, None]) ** 2).mean(1)  # [levels - 2]
     agent_loss = ((r_agent - targets[0]) ** 2).mean()  # level 0
     expert_loss = ((r_expert - targets[-1]) ** 2).mean()  # level p + 1
@@ -586,9 +601,9 @@ def ranking_loss(reward_net: RewardNet, agent_sa, agent_mask, expert_sa, expert_
     return level_losses.mean(), r_agent, r_expert
 
 
-def reward_loss(reward_net: RewardNet, agent_sa, agent_mask, expert_sa, expert_mask, args) -> tuple:
+def reward_loss(reward_net: RewardNet, inputs: dict, args) -> tuple:
     """The ranking loss alone. -> (loss, mean agent reward, mean expert reward)"""
-    loss, r_agent, r_expert = ranking_loss(reward_net, agent_sa, agent_mask, expert_sa, expert_mask, args)
+    loss, r_agent, r_expert = ranking_loss(reward_net, inputs)
     return loss, r_agent.mean(), r_expert.mean()
 
 
@@ -602,21 +617,22 @@ def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa,
     holdout = torch.zeros_like(agent_mask)  # [N, H]; none: fit on all, take all `steps`
     if patience:
         holdout = torch.rand(agent_mask.shape, device=agent_mask.device) < 0.2
-        if not (agent_mask & expert_mask & holdout).any():  # no pair held out: its loss would be NaN
+        if not (agent_mask & expert_mask & holdout).any():  # an empty held-out loss is NaN
             holdout, patience = torch.zeros_like(agent_mask), None
+    # the masks hold for the whole update: gathered once (each boolean-mask gather is a host sync)
+    fit = reward_inputs(agent_sa, agent_mask & ~holdout, expert_sa, expert_mask & ~holdout, args)
+    held_out = reward_inputs(agent_sa, agent_mask & holdout, expert_sa, expert_mask & holdout, args) if patience else {}
     best, since_best = float("inf"), 0
     for step in range(1, steps + 1):
         reward_net.train()
-        loss, agent_mean, expert_mean = reward_loss(reward_net, agent_sa, agent_mask & ~holdout, expert_sa,
-                                                    expert_mask & ~holdout, args)
+        loss, agent_mean, expert_mean = reward_loss(reward_net, fit, args)
         reward_optimizer.zero_grad()
         loss.backward()
         reward_optimizer.step()
         if patience:
             reward_net.eval()
             with torch.no_grad():
-                held_out_loss = reward_loss(reward_net, agent_sa, agent_mask & holdout, expert_sa,
-                                            expert_mask & holdout, args)[0].item()
+                held_out_loss = reward_loss(reward_net, held_out, args)[0].item()  # the step's one sync
             best, since_best = (held_out_loss, 0) if held_out_loss < best else (best, since_best + 1)
             if since_best >= patience:
                 break
@@ -681,8 +697,8 @@ def load_checkpoint(path: str, args: Args) -> dict:
 
 
 def save_run(path: str, modules: dict, log_alpha, buffer: ModelBuffer, device, **state) -> None:
-    """All the next iteration depends on, RNG states too, so a resumed run goes on as the unbroken one; renamed into
-    place, so a crash leaves the previous checkpoint."""
+    """All the next iteration depends on, RNG states too: a resumed run goes on as the unbroken one. Renamed into
+    place: a crash leaves the last checkpoint."""
     rng = dict(torch=torch.get_rng_state(), numpy=np.random.get_state(), random=random.getstate(),
                cuda=torch.cuda.get_rng_state() if device.type == "cuda" else None)
     torch.save(dict(**{name: module.state_dict() for name, module in modules.items()}, log_alpha=log_alpha.detach(),
@@ -694,23 +710,26 @@ def save_run(path: str, modules: dict, log_alpha, buffer: ModelBuffer, device, *
 def restore_run(checkpoint: dict, modules: dict, log_alpha, buffer: ModelBuffer, device) -> tuple:
     """save_run's state back in place. -> (RAL's rollout history, the last reward update's figures) on `device`"""
     for name, module in modules.items():
+        capturable = [group["capturable"] for group in getattr(module, "param_groups", [])]
         module.load_state_dict(checkpoint[name])
+        for group, flag in zip(getattr(module, "param_groups", []), capturable):
+            group["capturable"] = flag  # this run's --cuda-graph-updates
     with torch.no_grad():
         log_alpha.copy_(checkpoint["log_alpha"])
     for k, v in checkpoint["model_buffer"].items():
-        buffer.data[k][: len(v)] = v.to(device)
+        buffer.data[k][: len(v)] = v
     buffer.position, buffer.size = checkpoint["model_buffer_position"], len(checkpoint["model_buffer"]["dones"])
     torch.set_rng_state(checkpoint["rng"]["torch"])
     np.random.set_state(checkpoint["rng"]["numpy"])
     random.setstate(checkpoint["rng"]["random"])
-    if device.type == "cuda":
+    if device.type == "cuda" and checkpoint["rng"]["cuda"] is not None:  # a CPU run's: CUDA's seed
         torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
     agent_history = [(sa.to(device), mask.to(device)) for sa, mask in checkpoint["agent_history"]]
     return agent_history, {k: v.to(device) if torch.is_tensor(v) else v for k, v in checkpoint["reward_info"].items()}
 
 
 def defaults_help() -> str:
-    """The top of --help: the defaults resolve() fills in."""
+    """--help's top: the defaults resolve() fills in."""
     tasks = "\n".join(f"  {env} {data}: {h}, {lam}, {u}" for (env, data), (h, lam, u) in sorted(TASK_DEFAULTS.items()))
     return (f"{__doc__.splitlines()[0]}\n\nper task: --rollout-length, --penalty-coef, --penalty\n{tasks}\n"
             f"--reward-steps {PAL_REWARD_STEPS} with --leader pal, {RAL_REWARD_STEPS} with ral\n"
@@ -727,6 +746,13 @@ def train_world_model(args: Args, path: str, dataset_path: str) -> None:
     command += ["--max-epochs", str(args.world_model_max_epochs)] if args.world_model_max_epochs else []
     if subprocess.run(command).returncode != 0:
         raise SystemExit(f"error: world_model.py failed, so there is no world model at {path}")
+
+
+def device_time(device) -> float:
+    """time.time() once the queued kernels are done: a phase's time is theirs, not their launches'."""
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return time.time()
 
 
 def stop_on_signals() -> list:
@@ -838,7 +864,7 @@ if __name__ == "__main__":
                 reward_info = update_reward(reward_net, reward_optimizer, history_sa[agent_rows],
                                             history_mask[agent_rows], expert_sa[expert_rows], expert_mask[expert_rows],
                                             args.reward_steps, None, args)
-        reward_time = time.time() - iteration_start
+        reward_time = device_time(device) - iteration_start
 
         # model rollouts, the data of Alg. 1 lines 8-9 (MOPO)
         phase_start = time.time()
@@ -848,8 +874,8 @@ if __name__ == "__main__":
             rows = torch.randint(len(expert_states), (num_expert_starts,), device=device)
             starts = torch.cat([starts, expert_states[rows]])
         branch = rollout(actor, model, starts, args.rollout_length, done_fn, args.penalty, args.bf16_rollouts)
-        buffer.add({k: v[branch["mask"]] for k, v in branch.items() if k != "mask"})  # [N, h, ...] -> [kept, ...]
-        rollout_time = time.time() - phase_start
+        kept = buffer.add_rollout(branch)
+        rollout_time = device_time(device) - phase_start
 
         # Alg. 1 lines 8-9: SAC on r(s, a) - lambda * U(s, a) of the current reward net
         phase_start = time.time()
@@ -863,16 +889,14 @@ if __name__ == "__main__":
                 sac_graph.replay()
         else:
             sac_info = policy_updates(args.policy_steps)
-        if device.type == "cuda":
-            torch.cuda.synchronize()  # the GPU's time, not its launches'
         sac_updates += args.policy_steps
-        sac_time = time.time() - phase_start
+        sac_time = device_time(device) - phase_start
 
         # logging: the tensors come to the host together
         logged = {f"losses/{k}": v for k, v in sac_info.items()}
         logged.update({"losses/reward_loss": reward_info["reward_loss"], "reward/agent_mean": reward_info["agent_mean"],
                        "reward/expert_mean": reward_info["expert_mean"], "reward/steps": reward_info["steps"],
-                       "model/penalty_mean": branch["penalties"][branch["mask"]].mean(),
+                       "model/penalty_mean": kept["penalties"].mean(),
                        "model/rollout_steps_mean": branch["mask"].float().sum(1).mean()})
         logged = {k: float(v) for k, v in logged.items()}
         # a diverged run stops before it saves

@@ -31,7 +31,8 @@ def load_script(name: str):
 
 
 def collect_episodes(env_id: str, num_steps: int, seed: int, policy=None, max_episode_steps=None):
-    """Episodes of a policy (default: uniform random), as lists of (obs, act, next_obs, reward, terminated, truncated)."""
+    """Episodes of a policy (default: uniform random), as lists of (obs, act, next_obs, reward, terminated,
+    truncated)."""
     env = gym.make(env_id, max_episode_steps=max_episode_steps)
     env.action_space.seed(seed)
     rng = np.random.default_rng(seed)

@@ -184,7 +184,8 @@ def test_pick_snapshots_and_its_warnings():
     # a medium from before training began (step <= --learning-starts): untrained, said with its step
     e, m, warning = md.pick_snapshots(steps, np.array([30.0, 20.0, 50.0, 90.0, 31.0]), learning_starts=200)
     assert (e, m) == (3, 0)
-    assert warning.startswith("warning: the medium snapshot (step 100) is from before training began (--learning-starts 200)")
+    assert warning.startswith("warning: the medium snapshot (step 100) is from before training began "
+                              "(--learning-starts 200)")
     assert "(step 100)" in md.pick_snapshots(steps, np.array([30.0, 20.0, 50.0, 90.0, 31.0]), learning_starts=100)[2]
     assert md.pick_snapshots(steps, np.array([30.0, 20.0, 50.0, 90.0, 31.0]), learning_starts=99)[2] is None
 

@@ -13,7 +13,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from conftest import ONE_THREAD, ROOT, load_script
 
-FLAGS = ["--env", "hopper", "--policy-steps", "30", "--rollout-batch-size", "64", "--rollout-length", "5", "--eval-every", "1",
+FLAGS = ["--env", "hopper", "--policy-steps", "30", "--rollout-batch-size", "64", "--rollout-length", "5",
+         "--eval-every", "1",
          "--eval-episodes", "1", "--num-expert-trajs", "4", "--reward-horizon", "20", "--no-cuda",
          "--model-retain-iterations", "2"]  # a model buffer of 2 x 64 x 5 rows: it wraps within the 4 iterations
 
@@ -21,14 +22,18 @@ FLAGS = ["--env", "hopper", "--policy-steps", "30", "--rollout-batch-size", "64"
 @pytest.fixture(scope="module")
 def data_flags(hopper_file, hopper_expert_file, tmp_path_factory):
     path = tmp_path_factory.mktemp("wm") / "hopper.pt"
-    subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(path),
-                    "--max-epochs", "1", "--num-members", "3", "--num-elites", "2", "--no-cuda", "--output-dir", str(path.parent)],
+    subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path",
+                    str(path),
+                    "--max-epochs", "1", "--num-members", "3", "--num-elites", "2", "--no-cuda", "--output-dir",
+                    str(path.parent)],
                    cwd=ROOT, check=True, capture_output=True, env=ONE_THREAD)
-    return ["--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file, "--world-model-path", str(path), *FLAGS]
+    return ["--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file, "--world-model-path", str(path),
+            *FLAGS]
 
 
 def run(script, *flags):
-    return subprocess.run([sys.executable, script, *flags], cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
+    return subprocess.run([sys.executable, script, *flags], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          env=ONE_THREAD)
 
 
 def rows_without_timing(run_dir):
@@ -55,7 +60,8 @@ def test_stopped_and_resumed_run_equals_the_unbroken_run(data_flags, unbroken, t
     assert out.returncode == 0, out.stderr[-2000:]
     run_dir = only_run_dir(tmp_path)
     assert len(rows_without_timing(run_dir)) == 2
-    out = run("rankirl_rank.py", *data_flags, "--leader", "ral", "--iterations", "4", "--output-dir", str(tmp_path), "--resume", run_dir)
+    out = run("rankirl_rank.py", *data_flags, "--leader", "ral", "--iterations", "4", "--output-dir", str(tmp_path),
+              "--resume", run_dir)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "resumed" in out.stdout
     assert rows_without_timing(run_dir) == unbroken
@@ -79,7 +85,8 @@ def test_pal_runs_of_the_other_scripts_resume_exactly(data_flags, tmp_path, scri
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_signal_checkpoints_and_resume_continues_exactly(data_flags, unbroken, tmp_path, signum):
     flags = [*data_flags, "--leader", "ral", "--iterations", "4", "--output-dir", str(tmp_path), "--save-every", "100"]
-    process = subprocess.Popen([sys.executable, "rankirl_rank.py", *flags], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    process = subprocess.Popen([sys.executable, "rankirl_rank.py", *flags], cwd=ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE,
                                text=True, env=ONE_THREAD)
     for line in process.stdout:  # wait until the first iteration is done, then interrupt the second
         if line.startswith("iter 1/4"):
@@ -88,7 +95,8 @@ def test_signal_checkpoints_and_resume_continues_exactly(data_flags, unbroken, t
     stdout, stderr = process.communicate(timeout=120)
     assert process.returncode == 0 and "Traceback" not in stderr, stderr[-2000:]
     last = stdout.strip().splitlines()[-1]
-    assert last.startswith(f"stopped by {signum.name} after iteration") and "resume with: python rankirl_rank.py" in last
+    assert last.startswith(f"stopped by {signum.name} after iteration")
+    assert "resume with: python rankirl_rank.py" in last
     stopped_at = int(last.split("after iteration ")[1].split(";")[0])
     assert stopped_at < 4
     run_dir = only_run_dir(tmp_path)
@@ -101,8 +109,10 @@ def test_signal_checkpoints_and_resume_continues_exactly(data_flags, unbroken, t
 
 def test_a_second_signal_kills_at_once_and_leaves_no_checkpoint(data_flags, tmp_path):
     # 600 SAC updates an iteration: seconds, so the second signal lands while the first one's iteration still runs
-    flags = [*data_flags, "--iterations", "3", "--policy-steps", "600", "--output-dir", str(tmp_path), "--save-every", "100"]
-    process = subprocess.Popen([sys.executable, "rankirl_ml.py", *flags], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    flags = [*data_flags, "--iterations", "3", "--policy-steps", "600", "--output-dir", str(tmp_path), "--save-every",
+             "100"]
+    process = subprocess.Popen([sys.executable, "rankirl_ml.py", *flags], cwd=ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE,
                                text=True, env=ONE_THREAD)
     for line in process.stdout:
         if line.startswith("iter 1/3"):
@@ -121,16 +131,19 @@ def test_non_finite_loss_stops_with_the_last_good_checkpoint_kept(data_flags, tm
     out = run("rankirl_ml.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path))
     assert out.returncode == 0, out.stderr[-2000:]
     run_dir = only_run_dir(tmp_path)
-    out = run("rankirl_ml.py", *data_flags, "--iterations", "4", "--output-dir", str(tmp_path), "--resume", run_dir, "--penalty-coef", "nan",
+    out = run("rankirl_ml.py", *data_flags, "--iterations", "4", "--output-dir", str(tmp_path), "--resume", run_dir,
+              "--penalty-coef", "nan",
               "--save-every", "1")  # iteration 3 would checkpoint, were the check not before the save
     assert out.returncode != 0 and "Traceback" not in out.stderr
     last = out.stderr.strip().splitlines()[-1]
-    assert "non-finite" in last and "losses/qf_loss" in last and "iteration 3" in last and "checkpoint.pt (iteration 2)" in last
+    assert "non-finite" in last and "losses/qf_loss" in last and "iteration 3" in last
+    assert "checkpoint.pt (iteration 2)" in last
     assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["iteration"] == 2
     assert [row["iteration"] for row in rows_without_timing(run_dir)] == ["1", "2"]  # no row for the diverged iteration
     assert not os.path.exists(os.path.join(run_dir, "checkpoint.pt.tmp"))
     # diverged on a fresh run's first iteration: nothing to fall back on, and no checkpoint is written
-    out = run("rankirl_ml.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path / "fresh"), "--penalty-coef", "nan")
+    out = run("rankirl_ml.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path / "fresh"),
+              "--penalty-coef", "nan")
     assert out.returncode != 0 and "Traceback" not in out.stderr
     last = out.stderr.strip().splitlines()[-1]
     assert "non-finite" in last and "iteration 1" in last and last.endswith("Last good checkpoint: none yet")
@@ -153,7 +166,8 @@ def test_a_diverged_model_state_ends_its_branch_and_stays_out_of_sac(data_flags,
     obs = torch.as_tensor(ml.load_dataset(hopper_file, "Hopper-v4")["observations"][:500])
     next_obs, uncertainty = ml.model_step(model, obs, torch.zeros(500, 3), "max-std")
     assert 0 < (~torch.isfinite(next_obs).all(-1)).sum() < 500 and torch.isfinite(uncertainty).all()
-    out = run("rankirl_ml.py", *flags, "--iterations", "2", "--reward-patience", "0", "--reward-steps", "7", "--output-dir", str(tmp_path))
+    out = run("rankirl_ml.py", *flags, "--iterations", "2", "--reward-patience", "0", "--reward-steps", "7",
+              "--output-dir", str(tmp_path))
     assert out.returncode == 0, out.stderr[-2000:]
     run_dir = only_run_dir(tmp_path)
     assert [row["iteration"] for row in rows_without_timing(run_dir)] == ["1", "2"]
@@ -171,13 +185,16 @@ def test_resume_refuses_another_run(data_flags, tmp_path):
                                   ("rankirl_ml.py", ["--seed", "7"], "--seed 1, not 7"),
                                   ("rankirl_ml.py", ["--leader", "ral"], "--leader pal, not ral"),
                                   ("rankirl_ml.py", ["--num-expert-trajs", "3"], "--num-expert-trajs 4, not 3"),
-                                  # a smaller model buffer would not hold the restored one, a larger one would sample unwritten rows
+                                  # a smaller model buffer would not hold the restored one, a larger one would sample
+                                  # unwritten rows
                                   ("rankirl_ml.py", ["--rollout-batch-size", "32"], "--rollout-batch-size 64, not 32"),
-                                  ("rankirl_ml.py", ["--model-retain-iterations", "3"], "--model-retain-iterations 2, not 3")]:
+                                  ("rankirl_ml.py", ["--model-retain-iterations", "3"],
+                                   "--model-retain-iterations 2, not 3")]:
         out = run(script, *data_flags, *extra, "--iterations", "2", "--output-dir", str(tmp_path), "--resume", run_dir)
         assert out.returncode != 0 and "Traceback" not in out.stderr
         assert needle in out.stderr.strip().splitlines()[-1]
-    out = run("rankirl_ml.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path), "--resume", str(tmp_path / "nothing"))
+    out = run("rankirl_ml.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path), "--resume",
+              str(tmp_path / "nothing"))
     assert out.returncode != 0 and "no checkpoint at" in out.stderr.strip().splitlines()[-1]
 
 
@@ -191,8 +208,10 @@ def test_resume_checks_the_world_model_and_the_shapes_it_restores(tmp_path, name
     torch.save(dict(variant=f"{name}.py", args=asdict(args)), path)
     assert script.load_checkpoint(path, replace(args, iterations=8))["args"]["iterations"] == 4
     for key, value, needle in [("world_model_path", "other.pt", "--world-model-path wm.pt, not other.pt"),
-                               ("rollout_length", 6, "--rollout-length 5, not 6"), ("reward_horizon", 30, "--reward-horizon 20, not 30"),
-                               ("env", "walker2d", "--env hopper, not walker2d"), ("expert_dataset_path", "e.hdf5", "--expert-dataset-path None, not e.hdf5")]:
+                               ("rollout_length", 6, "--rollout-length 5, not 6"),
+                               ("reward_horizon", 30, "--reward-horizon 20, not 30"),
+                               ("env", "walker2d", "--env hopper, not walker2d"),
+                               ("expert_dataset_path", "e.hdf5", "--expert-dataset-path None, not e.hdf5")]:
         with pytest.raises(SystemExit, match=needle):
             script.load_checkpoint(path, replace(args, **{key: value}))
 

@@ -18,10 +18,16 @@ def fixed_trajectories(n=8, horizon=25, dim=14, seed=0):
     return agent, agent_mask, expert, torch.ones(n, horizon, dtype=torch.bool)
 
 
+def loss_of(module, net, agent, agent_mask, expert, expert_mask, args):
+    """A variant's reward loss on these steps, as update_reward calls it: its inputs gathered, then the loss."""
+    return module.reward_loss(net, module.reward_inputs(agent, agent_mask, expert, expert_mask, args), args)
+
+
 def level_means(module, net, agent, agent_mask, expert, args):
     pair = agent_mask
     with torch.no_grad():
-        return [net(module.mixup(agent[pair], expert[pair], 1 - a)).mean().item() for a in np.linspace(0, 1, args.rank_levels)]
+        return [net(module.mixup(agent[pair], expert[pair],
+                                 1 - a)).mean().item() for a in np.linspace(0, 1, args.rank_levels)]
 
 
 @pytest.mark.parametrize("module", [rank, ml_rank])
@@ -40,7 +46,8 @@ def test_exp_beta_target_family(module):
         assert t.shape == (6,) and t[0].item() == 0.0 and t[-1].item() == pytest.approx(k)
         assert (torch.diff(t) > 0).all()  # monotone
     np.testing.assert_allclose(module.rank_targets(6, k, 0.0).numpy(), k * np.linspace(0, 1, 6), rtol=1e-6)
-    np.testing.assert_allclose(module.rank_targets(6, k, 1e-7).numpy(), k * np.linspace(0, 1, 6), atol=1e-4)  # the limit
+    # the limit
+    np.testing.assert_allclose(module.rank_targets(6, k, 1e-7).numpy(), k * np.linspace(0, 1, 6), atol=1e-4)
     concave = module.rank_targets(6, k, -1.0)
     assert (concave[1:-1] > k * torch.linspace(0, 1, 6)[1:-1]).all()  # above the chord
     assert (torch.diff(torch.diff(concave)) < 0).all()  # shrinking increments
@@ -57,11 +64,11 @@ def test_ranking_loss_is_zero_when_the_reward_equals_the_targets(beta):
     mask = torch.ones(3, 10, dtype=torch.bool)
     k = args.rank_k
     reward = (lambda sa: k * sa[:, 0]) if beta == 0 else (lambda sa: k * torch.expm1(beta * sa[:, 0]) / np.expm1(beta))
-    loss, r_agent, r_expert = rank.reward_loss(reward, agent, mask, expert, mask, args)
+    loss, r_agent, r_expert = loss_of(rank, reward, agent, mask, expert, mask, args)
     assert loss.item() == pytest.approx(0.0, abs=1e-9)
     assert r_agent.item() == 0.0 and r_expert.item() == pytest.approx(k)
     # off by one everywhere: every level's squared error is 1
-    loss = rank.reward_loss(lambda sa: reward(sa) + 1, agent, mask, expert, mask, args)[0]
+    loss = loss_of(rank, lambda sa: reward(sa) + 1, agent, mask, expert, mask, args)[0]
     assert loss.item() == pytest.approx(1.0, rel=1e-5)
 
 
@@ -73,10 +80,10 @@ def test_reward_steps_lower_the_loss_and_order_the_levels(module):
     net = module.RewardNet(14, 0).eval()
     optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
     with torch.no_grad():
-        loss_before = rank.reward_loss(net.train(), agent, agent_mask, expert, expert_mask, args)[0].item()
+        loss_before = loss_of(rank, net.train(), agent, agent_mask, expert, expert_mask, args)[0].item()
     module.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 150, None, args)
     with torch.no_grad():
-        loss_after = rank.reward_loss(net.train(), agent, agent_mask, expert, expert_mask, args)[0].item()
+        loss_after = loss_of(rank, net.train(), agent, agent_mask, expert, expert_mask, args)[0].item()
     assert loss_after < 0.2 * loss_before, (loss_before, loss_after)
     net.eval()
     after = level_means(module, net, agent, agent_mask, expert, args)
@@ -90,14 +97,21 @@ def test_pal_update_stops_early_on_the_held_out_loss():
     args = rank.Args()
     net = rank.RewardNet(14, 0)
     optimizer = torch.optim.Adam(net.parameters(), lr=3e-2)  # large steps: the held-out loss soon stops falling
-    calls, reward_loss = [], rank.reward_loss  # each loss evaluation: the agent mask it saw, training or not, mode, loss
+    calls, masks = [], {}  # each loss evaluation: the agent mask its inputs came from, training or not, mode, loss
+    reward_inputs, reward_loss = rank.reward_inputs, rank.reward_loss
 
-    def recording_loss(reward_net, agent_sa, a_mask, expert_sa, e_mask, loss_args):
-        out = reward_loss(reward_net, agent_sa, a_mask, expert_sa, e_mask, loss_args)
-        calls.append((a_mask.clone(), torch.is_grad_enabled(), reward_net.training, out[0].item()))
+    def recording_inputs(agent_sa, a_mask, expert_sa, e_mask, loss_args):
+        inputs = reward_inputs(agent_sa, a_mask, expert_sa, e_mask, loss_args)
+        masks[id(inputs)] = a_mask.clone()
+        return inputs
+
+    def recording_loss(reward_net, inputs, loss_args):
+        out = reward_loss(reward_net, inputs, loss_args)
+        calls.append((masks[id(inputs)], torch.is_grad_enabled(), reward_net.training, out[0].item()))
         return out
 
     with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(rank, "reward_inputs", recording_inputs)
         patch.setattr(rank, "reward_loss", recording_loss)
         info = rank.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 2000, 3, args)
     assert 3 < info["steps"] < 2000
@@ -117,7 +131,8 @@ def test_pal_update_without_a_held_out_pair_fits_on_all_steps(module, monkeypatc
     real_rand = torch.rand
     monkeypatch.setattr(torch, "rand", lambda *a, **k: real_rand(*a, **k) + 1)  # a draw that holds no step out
     net = module.RewardNet(14, 0)
-    info = module.update_reward(net, torch.optim.Adam(net.parameters()), agent, agent_mask, expert, expert_mask, 20, 3, module.Args())
+    info = module.update_reward(net, torch.optim.Adam(net.parameters()), agent, agent_mask, expert, expert_mask, 20, 3,
+                                module.Args())
     assert info["steps"] == 20 and torch.isfinite(info["reward_loss"])  # not stopped by a NaN held-out loss
 
 
@@ -129,7 +144,8 @@ def test_pal_update_holding_out_no_pair_fits_on_all_steps(module, monkeypatch):
     expert_mask[:, 2:] = False
     monkeypatch.setattr(torch, "rand", lambda shape, **k: (torch.arange(shape[-1]) < 2).float().expand(shape).clone())
     net = module.RewardNet(14, 0)
-    info = module.update_reward(net, torch.optim.Adam(net.parameters()), agent, agent_mask, expert, expert_mask, 20, 3, module.Args())
+    info = module.update_reward(net, torch.optim.Adam(net.parameters()), agent, agent_mask, expert, expert_mask, 20, 3,
+                                module.Args())
     assert info["steps"] == 20 and torch.isfinite(info["reward_loss"])  # an expert-free held-out set would be NaN
 
 
@@ -140,7 +156,8 @@ def test_ranking_loss_written_out_on_padded_demonstrations(module):
     expert[~expert_mask] = float("nan")
     args = module.Args()
     net = lambda sa: sa[:, 0] + 2 * sa[:, 1]  # any function of (s, a) will do
-    loss, r_agent, r_expert = module.ranking_loss(net, agent, agent_mask, expert, expert_mask, args)
+    loss, r_agent, r_expert = module.ranking_loss(net, module.reward_inputs(agent, agent_mask, expert, expert_mask,
+                                                                            args))
     targets = module.rank_targets(args.rank_levels, args.rank_k, args.rank_beta)
     pair = agent_mask & expert_mask
     levels = [((net(agent[agent_mask]) - targets[0]) ** 2).mean()]
@@ -160,7 +177,7 @@ def test_one_ml_step_raises_expert_reward_relative_to_agent():
 
     def gap():
         with torch.no_grad():
-            _, r_agent, r_expert = ml.reward_loss(net.train(), agent, agent_mask, expert, expert_mask, args)
+            _, r_agent, r_expert = loss_of(ml, net.train(), agent, agent_mask, expert, expert_mask, args)
         return (r_expert - r_agent).item()
 
     before = gap()
@@ -173,14 +190,15 @@ def test_one_ml_step_raises_expert_reward_relative_to_agent():
 def test_reward_l2_gives_the_ml_loss_its_minimum_at_agent_0_and_expert_1_over_c():
     agent, agent_mask, expert, expert_mask = fixed_trajectories()
     constant = lambda value: (lambda sa: torch.full((len(sa),), value))
-    loss = ml.reward_loss(constant(2.0), agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.1))[0]
+    loss = loss_of(ml, constant(2.0), agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.1))[0]
     assert loss.item() == pytest.approx(0.1 * 2 * (2.0 - 5.0) ** 2)  # the ML part is 0 for a constant reward
     means = {}
     for c in (0.0, 0.2):  # 0.2, not the default 0.1, so that the expert's optimum 1/c = 5 lies inside the clamp
         torch.manual_seed(0)
         net = ml.RewardNet(14, 0)
         optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
-        info = ml.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 1000, None, ml.Args(reward_l2=c))
+        info = ml.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 1000, None,
+                                ml.Args(reward_l2=c))
         means[c] = info["agent_mean"].item(), info["expert_mean"].item()
     assert means[0.0][0] < -9.5 and means[0.0][1] > 9.5  # no minimum: both run to the clamp
     # not negative where the agent goes: a negative reward would make ending an episode better than living
@@ -194,17 +212,20 @@ def test_ml_plus_rank_minimum_is_shifted_below_the_agents_target():
     torch.manual_seed(0)
     net = ml_rank.RewardNet(14, 0)
     optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
-    info = ml_rank.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 1000, None, ml_rank.Args(rank_coef=3.0, rank_k=5.0))
-    assert info["agent_mean"].item() == pytest.approx(-1, abs=0.1) and info["expert_mean"].item() == pytest.approx(6, abs=0.1)
+    info = ml_rank.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 1000, None,
+                                 ml_rank.Args(rank_coef=3.0, rank_k=5.0))
+    assert info["agent_mean"].item() == pytest.approx(-1, abs=0.1)
+    assert info["expert_mean"].item() == pytest.approx(6, abs=0.1)
 
 
 def test_ml_plus_rank_is_the_sum():
     agent, agent_mask, expert, expert_mask = fixed_trajectories()
     args = ml_rank.Args(rank_coef=0.5)
     net = lambda sa: sa[:, 0] + 0.1 * sa[:, 1]  # any fixed reward
-    ml_part = ml.reward_loss(net, agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.0))[0]  # eq. 3 alone: the ranking term bounds it
-    rank_part = rank.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
-    total = ml_rank.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
+    # eq. 3 alone: the ranking term bounds it
+    ml_part = loss_of(ml, net, agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.0))[0]
+    rank_part = loss_of(rank, net, agent, agent_mask, expert, expert_mask, args)[0]
+    total = loss_of(ml_rank, net, agent, agent_mask, expert, expert_mask, args)[0]
     assert total.item() == pytest.approx((ml_part + 0.5 * rank_part).item(), rel=1e-6)
 
 
@@ -215,7 +236,7 @@ def test_ml_loss_written_out_on_padded_demonstrations():
     expert_mask = torch.ones(4, 6, dtype=torch.bool)
     expert_mask[:, 4:] = False
     expert[~expert_mask] = float("nan")  # padding must never be read
-    loss, _, _ = ml.reward_loss(lambda sa: sa[:, 0], agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.1))
+    loss, _, _ = loss_of(ml, lambda sa: sa[:, 0], agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.1))
     a, e = agent[agent_mask][:, 0], expert[expert_mask][:, 0]  # eq. 3, plus c (r - m)^2 on both sides, m = 1 / (2c) = 5
     torch.testing.assert_close(loss, a.mean() - e.mean() + 0.1 * ((a - 5).pow(2).mean() + (e - 5).pow(2).mean()))
 
@@ -225,7 +246,7 @@ def test_ml_loss_evaluates_agent_and_expert_in_one_batch_norm_pass():
     net = ml.RewardNet(14, 0).train()
     agent, expert = torch.randn(3, 5, 14), torch.randn(3, 5, 14) + 2
     mask = torch.ones(3, 5, dtype=torch.bool)
-    _, agent_mean, expert_mean = ml.reward_loss(net, agent, mask, expert, mask, ml.Args())
+    _, agent_mean, expert_mean = loss_of(ml, net, agent, mask, expert, mask, ml.Args())
     both = net(torch.cat([agent[mask], expert[mask]]))  # normalized together: separate passes would differ
     torch.testing.assert_close(agent_mean, both[:15].mean())
     torch.testing.assert_close(expert_mean, both[15:].mean())
@@ -254,9 +275,9 @@ def test_ml_plus_rank_weighs_the_two_terms_equally_by_default():
     agent, agent_mask, expert, expert_mask = fixed_trajectories()
     net = lambda sa: sa[:, 0] + 0.1 * sa[:, 1]
     args = ml_rank.Args()
-    ml_part = ml.reward_loss(net, agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.0))[0]
-    rank_part = rank.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
-    total = ml_rank.reward_loss(net, agent, agent_mask, expert, expert_mask, args)[0]
+    ml_part = loss_of(ml, net, agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.0))[0]
+    rank_part = loss_of(rank, net, agent, agent_mask, expert, expert_mask, args)[0]
+    total = loss_of(ml_rank, net, agent, agent_mask, expert, expert_mask, args)[0]
     assert total.item() == pytest.approx((ml_part + rank_part).item(), rel=1e-6)
 
 
@@ -267,16 +288,24 @@ def test_pal_holds_out_a_fifth_of_both_sides_and_the_reward_ends_in_eval_mode(mo
     torch.manual_seed(0)
     agent, agent_mask, expert, expert_mask = fixed_trajectories(n=32, horizon=50)
     args = module.Args()
-    calls, reward_loss = [], module.reward_loss  # (agent mask, expert mask, training or held out)
+    calls, masks = [], {}  # each loss evaluation: (agent mask, expert mask) of its inputs, training or held out
+    reward_inputs, reward_loss = module.reward_inputs, module.reward_loss
 
-    def recording_loss(reward_net, agent_sa, a_mask, expert_sa, e_mask, loss_args):
-        calls.append((a_mask.clone(), e_mask.clone(), torch.is_grad_enabled()))
-        return reward_loss(reward_net, agent_sa, a_mask, expert_sa, e_mask, loss_args)
+    def recording_inputs(agent_sa, a_mask, expert_sa, e_mask, loss_args):
+        inputs = reward_inputs(agent_sa, a_mask, expert_sa, e_mask, loss_args)
+        masks[id(inputs)] = a_mask.clone(), e_mask.clone()
+        return inputs
+
+    def recording_loss(reward_net, inputs, loss_args):
+        calls.append((*masks[id(inputs)], torch.is_grad_enabled()))
+        return reward_loss(reward_net, inputs, loss_args)
 
     net = module.RewardNet(14, 0)
     with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(module, "reward_inputs", recording_inputs)
         patch.setattr(module, "reward_loss", recording_loss)
-        module.update_reward(net, torch.optim.Adam(net.parameters(), lr=1e-3), agent, agent_mask, expert, expert_mask, 3, 3, args)
+        module.update_reward(net, torch.optim.Adam(net.parameters(), lr=1e-3), agent, agent_mask, expert, expert_mask,
+                             3, 3, args)
     (train_agent, train_expert, _), (held_agent, held_expert, _) = calls[0], calls[1]
     assert calls[0][2] and not calls[1][2]
     assert not (train_expert & held_expert).any() and ((train_expert | held_expert) == expert_mask).all()
@@ -285,5 +314,28 @@ def test_pal_holds_out_a_fifth_of_both_sides_and_the_reward_ends_in_eval_mode(mo
     assert 0.15 < fraction < 0.25, fraction  # a fifth, of 1600 expert steps
     assert not net.training
     net.train()
-    info = module.update_reward(net, torch.optim.Adam(net.parameters(), lr=1e-3), agent, agent_mask, expert, expert_mask, 2, None, args)
+    info = module.update_reward(net, torch.optim.Adam(net.parameters(), lr=1e-3), agent, agent_mask, expert,
+                                expert_mask, 2, None, args)
     assert info["steps"] == 2 and not net.training
+
+
+@pytest.mark.parametrize("module", [ml, rank, ml_rank])
+def test_a_pal_reward_update_gathers_its_inputs_once_not_per_step(module, monkeypatch):
+    """On CUDA each boolean-mask gather (nonzero) and host-to-device copy is a host sync: the masks and targets hold for
+    the whole update, so they are gathered and built once (fit and held out), whatever its steps; the numbers are
+    those of a loss taken on the masks directly (test_ranking_loss_written_out_on_padded_demonstrations)."""
+    agent, agent_mask, expert, expert_mask = fixed_trajectories()
+    built, counts = [], {}
+    if hasattr(module, "rank_targets"):
+        rank_targets = module.rank_targets
+        monkeypatch.setattr(module, "rank_targets", lambda *a: built.append(1) or rank_targets(*a))
+    for steps in (2, 6):  # patience 100: every step taken, each with its held-out loss
+        torch.manual_seed(0)
+        net = module.RewardNet(14, 0)
+        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as profile:
+            info = module.update_reward(net, torch.optim.Adam(net.parameters()), agent, agent_mask, expert, expert_mask,
+                                        steps, 100, module.Args())
+        assert info["steps"] == steps
+        counts[steps] = {e.key: e.count for e in profile.key_averages()}
+    assert counts[2]["aten::nonzero"] == counts[6]["aten::nonzero"] > 0  # no gather per step
+    assert built == ([1, 1] * 2 if hasattr(module, "rank_targets") else [])  # targets: fit and held out, per update

@@ -22,10 +22,12 @@ def fake_run(root, env, dataset, variant, seed, scores):
     run_dir = root / f"{env}-{dataset}__{variant}__{seed}__1700000000"
     run_dir.mkdir(parents=True)
     with open(run_dir / "progress.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["iteration", "sac_updates", "wall_time_s", "eval_return", "normalized_score"])
+        writer = csv.DictWriter(f, fieldnames=["iteration", "sac_updates", "wall_time_s", "eval_return",
+                                               "normalized_score"])
         writer.writeheader()
         for i, s in enumerate(scores, 1):
-            writer.writerow(dict(iteration=5 * i, sac_updates=5000 * i, wall_time_s=10 * i, eval_return=30 * s, normalized_score=s))
+            writer.writerow(dict(iteration=5 * i, sac_updates=5000 * i, wall_time_s=10 * i, eval_return=30 * s,
+                                 normalized_score=s))
     return str(run_dir)
 
 
@@ -51,7 +53,8 @@ def test_stability_of_the_second_half():
 
 def test_plot_results_draws_a_png(tmp_path):
     runs = [fake_run(tmp_path, "hopper", dataset, variant, seed, np.linspace(0, 50 + seed, 6))
-            for dataset in ("medium-replay", "medium-expert") for variant in ("rankirl_ml", "rankirl_rank") for seed in (1, 2)]
+            for dataset in ("medium-replay", "medium-expert") for variant in ("rankirl_ml",
+                                                                              "rankirl_rank") for seed in (1, 2)]
     out = tmp_path / "fig" / "curves.png"
     result = subprocess.run([sys.executable, "scripts/plot_results.py", *runs, "--out", str(out)], cwd=ROOT,
                             capture_output=True, text=True, timeout=120)
@@ -63,25 +66,30 @@ def test_plot_results_draws_a_png(tmp_path):
     assert ("hopper medium-replay rankirl_rank: final normalized_score 40.8 (seed 1), 41.6 (seed 2); mean 41.2 +- 0.4; "
             "second half: swing 10.3, dips 0, 0") in result.stdout
     # the coverage panel pools each dataset's runs: four per dataset here, finals 40.8 and 41.6 twice
-    assert "hopper medium-expert model, all variants: final normalized_score mean 41.2 +- 0.4 over 4 runs" in result.stdout
+    assert ("hopper medium-expert model, all variants: final normalized_score mean 41.2 +- 0.4 over 4 runs"
+            in result.stdout)
     bad = subprocess.run([sys.executable, "scripts/plot_results.py", str(tmp_path), "--out", str(out)], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "not a rankirl run directory" in bad.stderr and "Traceback" not in bad.stderr
     # fake runs have no episode_length column (runs from before 2026-12-14)
-    old = subprocess.run([sys.executable, "scripts/plot_results.py", runs[0], "--metric", "episode_length", "--out", str(out)],
+    old = subprocess.run([sys.executable, "scripts/plot_results.py", runs[0], "--metric", "episode_length", "--out",
+                          str(out)],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert old.returncode != 0 and "Traceback" not in old.stderr
-    assert old.stderr.strip().splitlines()[-1] == f"error: {os.path.join(runs[0], 'progress.csv')}: no episode_length column, or no rows; pick another --metric"
+    assert old.stderr.strip().splitlines()[-1] == (f"error: {os.path.join(runs[0], 'progress.csv')}: no episode_length "
+                                                   "column, or no rows; pick another --metric")
 
 
 def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
-    env = {**ONE_THREAD, "PYTHON": sys.executable, "ENV": "hopper", "ENV_ID": "Hopper-v4", "SAC_STEPS": "1500", "ITERATIONS": "2",
+    env = {**ONE_THREAD, "PYTHON": sys.executable, "ENV": "hopper", "ENV_ID": "Hopper-v4", "SAC_STEPS": "1500",
+           "ITERATIONS": "2",
            "COLLECT_FLAGS": "--learning-starts 500 --snapshot-every 500 --snapshot-eval-episodes 1 --random-size 600 "
                             "--medium-size 600 --expert-size 2500",
            "WORLD_MODEL_FLAGS": "--max-epochs 1",
-           "VARIANT_FLAGS": "--rollout-batch-size 64 --rollout-length 3 --policy-steps 5 --eval-every 1 --eval-episodes 1 "
-                            "--num-expert-trajs 3 --reward-horizon 20"}
-    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+           "VARIANT_FLAGS": "--rollout-batch-size 64 --rollout-length 3 --policy-steps 5 --eval-every 1 "
+                            "--eval-episodes 1 --num-expert-trajs 3 --reward-horizon 20"}
+    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True,
+                            text=True,
                             timeout=600, env=env)
     assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-3000:])
     summary = json.loads((tmp_path / "summary.json").read_text())
@@ -92,22 +100,26 @@ def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
         assert np.isfinite(v["final_return"]) and np.isfinite(v["final_score"])
         with open(os.path.join(v["run_dir"], "progress.csv")) as f:
             returns = [float(r["eval_return"]) for r in csv.DictReader(f)]
-        assert len(returns) == 2 and v["final_return"] == pytest.approx(np.mean(returns[-3:]))  # the last three, here two
+        # the last three, here two
+        assert len(returns) == 2 and v["final_return"] == pytest.approx(np.mean(returns[-3:]))
         # the score is against the collected random and expert policies, as D4RL's is against its own
         random_return, expert_return = summary["random_return"], summary["expert_return"]
-        assert v["final_score"] == pytest.approx(100 * (v["final_return"] - random_return) / (expert_return - random_return))
+        score = lambda r: 100 * (r - random_return) / (expert_return - random_return)  # noqa: E731
+        assert v["final_score"] == pytest.approx(score(v["final_return"]))
         # the second half: evaluations after iteration 2 / 2, here iteration 2's alone
         assert v["second_half_return"] == pytest.approx(returns[1])
-        assert v["second_half_score"] == pytest.approx(100 * (returns[1] - random_return) / (expert_return - random_return))
+        assert v["second_half_score"] == pytest.approx(score(returns[1]))
     assert summary["minutes"] == sum(summary["stage_minutes"].values()) > 0
     assert (tmp_path / "learning_curves.png").stat().st_size > 0
 
     # a rerun skips what is finished and resumes a stopped variant (here: one whose log lost its final line) to the
     # new ITERATIONS from its checkpoint, in the same run directory
     log = tmp_path / "rank.log"
-    log.write_text("".join(line for line in log.read_text().splitlines(True) if not line.startswith("final normalized score")))
+    log.write_text("".join(line for line in log.read_text().splitlines(True)
+                           if not line.startswith("final normalized score")))
     collect_seconds = (tmp_path / "times" / "collect").read_text()
-    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True,
+                            text=True,
                             timeout=600, env={**env, "ITERATIONS": "3"})
     assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-3000:])
     assert "resumed" in log.read_text() and log.read_text().splitlines()[-1].startswith("final normalized score")
@@ -116,10 +128,12 @@ def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
     with open(os.path.join(again["variants"]["rank"]["run_dir"], "progress.csv")) as f:
         rows = list(csv.DictReader(f))
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
-    assert again["variants"]["rank"]["second_half_return"] == pytest.approx(np.mean([float(r["eval_return"]) for r in rows[1:]]))  # after 1.5
+    # after 1.5
+    assert again["variants"]["rank"]["second_half_return"] == pytest.approx(np.mean([float(r["eval_return"])
+                                                                                     for r in rows[1:]]))
     # stability over the evaluations after 1.5: swing the mean absolute change, dips those 30 points under the median
-    scores = [100 * (float(r["eval_return"]) - again["random_return"]) / (again["expert_return"] - again["random_return"])
-              for r in rows[1:]]
+    low, high = again["random_return"], again["expert_return"]
+    scores = [100 * (float(r["eval_return"]) - low) / (high - low) for r in rows[1:]]
     assert again["variants"]["rank"]["swing"] == pytest.approx(abs(scores[1] - scores[0]))
     assert again["variants"]["rank"]["dips"] == sum(s < np.median(scores) - 30 for s in scores)
     assert summary["variants"]["ml"]["swing"] is None  # one evaluation after the midpoint: no change to measure
@@ -131,7 +145,8 @@ def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
     (tmp_path / "world_model.log").unlink()
     (tmp_path / "runs" / "hopper-medium-replay__rankirl_ml__1__1000000000").mkdir()
     (tmp_path / "learning_curves.png").unlink()
-    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True,
+                            text=True,
                             timeout=600, env={**env, "ITERATIONS": "3"})
     assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-3000:])
     assert json.loads((tmp_path / "summary.json").read_text())["variants"] == again["variants"]
@@ -144,10 +159,13 @@ def test_learning_check_fails_loudly_when_a_variant_fails(tmp_path):
     (tmp_path / "data" / "hopper_expert-v2.hdf5").touch()
     (tmp_path / "runs" / "world_models").mkdir(parents=True)
     (tmp_path / "runs" / "world_models" / "hopper-medium-replay.pt").touch()
-    env = {**ONE_THREAD, "PYTHON": sys.executable, "ENV": "hopper", "ENV_ID": "Hopper-v4", "VARIANT_FLAGS": "--rollout-length 0"}
-    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+    env = {**ONE_THREAD, "PYTHON": sys.executable, "ENV": "hopper", "ENV_ID": "Hopper-v4",
+           "VARIANT_FLAGS": "--rollout-length 0"}
+    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True,
+                            text=True,
                             timeout=300, env=env)
-    assert result.returncode == 1 and "error: a variant failed" in result.stderr, (result.stdout[-2000:], result.stderr[-2000:])
+    assert result.returncode == 1 and "error: a variant failed" in result.stderr, (result.stdout[-2000:],
+                                                                                   result.stderr[-2000:])
     assert "--rollout-length 0: must be at least 1" in (tmp_path / "rank.log").read_text()
     assert not (tmp_path / "summary.json").exists()
 
@@ -160,9 +178,11 @@ def test_learning_check_fails_loudly_when_a_variant_fails(tmp_path):
                            'esac\n')
     fake_python.chmod(0o755)
     start = time.time()
-    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+    result = subprocess.run(["bash", "scripts/learning_check.sh", str(tmp_path)], cwd=ROOT, capture_output=True,
+                            text=True,
                             timeout=300, env={**env, "PYTHON": str(fake_python), "VARIANT_FLAGS": ""})
-    assert result.returncode == 1 and "error: a variant failed" in result.stderr, (result.stdout[-2000:], result.stderr[-2000:])
+    assert result.returncode == 1 and "error: a variant failed" in result.stderr, (result.stdout[-2000:],
+                                                                                   result.stderr[-2000:])
     assert time.time() - start < 30  # not after the 60 s the others would take
     assert (tmp_path / "stopped_rankirl_rank.py").exists() and (tmp_path / "stopped_rankirl_ml_rank.py").exists()
 
@@ -201,8 +221,9 @@ def test_benchmark_speed_writes_its_figures(tmp_path):
     assert "sac_efficiency" in result.stdout and figures["cpu"]
 
 
-SCRIPTS_WITH_ARGS = ["rankirl_ml.py", "rankirl_rank.py", "rankirl_ml_rank.py", "world_model.py", "scripts/make_dataset.py",
-                     "scripts/benchmark_speed.py", "scripts/plot_results.py"]
+SCRIPTS_WITH_ARGS = ["rankirl_ml.py", "rankirl_rank.py", "rankirl_ml_rank.py", "world_model.py",
+                     "scripts/make_dataset.py",
+                     "scripts/benchmark_speed.py", "scripts/plot_results.py", "scripts/gpu_check.py"]
 
 
 def _args_class(tree):
@@ -269,5 +290,6 @@ def test_variants_copy_world_models_data_and_model_code_unchanged():
         for obj in shared:
             assert code(getattr(variant, obj)) == code(getattr(wm, obj)), (name, obj)
         for method in ("__init__", "forward"):
-            assert code(getattr(variant.GaussianEnsemble, method)) == code(getattr(wm.GaussianEnsemble, method)), (name, method)
+            assert code(getattr(variant.GaussianEnsemble, method)) == code(getattr(wm.GaussianEnsemble,
+                                                                                   method)), (name, method)
         assert variant.D4RL_URL == wm.D4RL_URL and variant.ENV_IDS == wm.ENV_IDS

@@ -27,8 +27,10 @@ def variant(request):
 @pytest.fixture(scope="module")
 def world_model_file(tmp_path_factory, hopper_file):
     path = tmp_path_factory.mktemp("wm") / "hopper.pt"
-    subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(path),
-                    "--max-epochs", "1", "--no-cuda", "--output-dir", str(path.parent)], cwd=ROOT, check=True, capture_output=True, env=ONE_THREAD)
+    subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path",
+                    str(path),
+                    "--max-epochs", "1", "--no-cuda", "--output-dir", str(path.parent)], cwd=ROOT, check=True,
+                   capture_output=True, env=ONE_THREAD)
     return str(path)
 
 
@@ -37,7 +39,8 @@ class FixedEnsemble(torch.nn.Module):
 
     def __init__(self, delta, logvar, elites=None):
         super().__init__()
-        self.delta, self.logvar = torch.as_tensor(delta, dtype=torch.float32), torch.as_tensor(logvar, dtype=torch.float32)
+        self.delta, self.logvar = torch.as_tensor(delta,
+                                                  dtype=torch.float32), torch.as_tensor(logvar, dtype=torch.float32)
         self.elites = torch.arange(len(self.delta)) if elites is None else torch.tensor(elites)
 
     def forward(self, obs, act):  # [E, obs_dim] per member -> [E, B, obs_dim]
@@ -59,7 +62,8 @@ def test_penalties_on_a_hand_made_ensemble(variant):
     torch.testing.assert_close(variant.model_step(model, obs, act, "ensemble-std")[1], torch.full((4,), 8.0**0.5))
     # each next state is one member's sample
     assert ((next_obs.abs() < 1e-6).all(-1) | ((next_obs - 4).abs() < 1e-6).all(-1)).all()
-    # ensemble-std is the mean over dims of each dim's std, not the root of ensemble-var: spreads 8 and 0 give 1.41, not 2
+    # ensemble-std is the mean over dims of each dim's std, not the root of ensemble-var: spreads 8 and 0 give 1.41,
+    # not 2
     model = FixedEnsemble(torch.tensor([[0.0, 0.0], [4.0, 0.0]]), torch.full((2, 2), -40.0))
     torch.testing.assert_close(variant.model_step(model, obs, act, "ensemble-var")[1], torch.full((4,), 4.0))
     torch.testing.assert_close(variant.model_step(model, obs, act, "ensemble-std")[1], torch.full((4,), 8.0**0.5 / 2))
@@ -78,7 +82,8 @@ def test_penalties_on_a_hand_made_ensemble(variant):
 def test_next_states_come_from_the_elites_and_u_from_every_member_held(variant):
     obs, act = torch.zeros(2000, 2), torch.zeros(2000, 1)
     # member 1 is no elite: far off (100) and wide (std 3, 4); the elites 0 and 2 predict 0 and 2 with tiny sigmas
-    model = FixedEnsemble(torch.tensor([[0.0, 0.0], [100.0, 100.0], [2.0, 2.0]]), torch.tensor([[-40.0] * 2, [2 * np.log(3), 2 * np.log(4)], [-40.0] * 2]), elites=[0, 2])
+    model = FixedEnsemble(torch.tensor([[0.0, 0.0], [100.0, 100.0], [2.0, 2.0]]),
+                          torch.tensor([[-40.0] * 2, [2 * np.log(3), 2 * np.log(4)], [-40.0] * 2]), elites=[0, 2])
     torch.manual_seed(0)
     next_obs, u = variant.model_step(model, obs, act, "max-std")
     on_elite = [((next_obs - value).abs() < 1e-6).all(-1) for value in (0.0, 2.0)]
@@ -87,12 +92,14 @@ def test_next_states_come_from_the_elites_and_u_from_every_member_held(variant):
 
 
 def test_penalty_members_all_keeps_the_ensemble_and_elites_drops_the_rest(variant, world_model_file, hopper_file):
-    load = lambda members: variant.load_world_model(world_model_file, "hopper", 11, 3, torch.device("cpu"), hopper_file, members)
+    load = lambda members: variant.load_world_model(world_model_file, "hopper", 11, 3, torch.device("cpu"), hopper_file,
+                                                    members)
     elites_only, full = load("elites"), load("all")
     assert full.layers[0].weight.shape[0] == 7 and len(full.elites) == 5 and len(set(full.elites.tolist())) == 5
     assert elites_only.layers[0].weight.shape[0] == 5 and elites_only.elites.tolist() == [0, 1, 2, 3, 4]
     for dropped, kept in zip(elites_only.layers, full.layers):
-        assert torch.equal(dropped.weight, kept.weight[full.elites]) and torch.equal(dropped.bias, kept.bias[full.elites])
+        assert torch.equal(dropped.weight, kept.weight[full.elites]) and torch.equal(dropped.bias,
+                                                                                     kept.bias[full.elites])
     data = variant.load_dataset(hopper_file, "Hopper-v4")
     obs, act = torch.as_tensor(data["observations"][:500]), torch.as_tensor(data["actions"][:500])
     with torch.no_grad():
@@ -117,7 +124,8 @@ def test_chunked_model_step_equals_the_plain_computation(variant):
     torch.testing.assert_close(u, std.norm(dim=-1).amax(0), rtol=0, atol=1e-6)
 
 
-@pytest.mark.parametrize("env_name, env_id", [("hopper", "Hopper-v4"), ("walker2d", "Walker2d-v4"), ("halfcheetah", "HalfCheetah-v4")])
+@pytest.mark.parametrize("env_name, env_id", [("hopper", "Hopper-v4"), ("walker2d", "Walker2d-v4"),
+                                              ("halfcheetah", "HalfCheetah-v4")])
 def test_termination_functions_agree_with_the_real_env(variant, env_name, env_id):
     episodes = collect_episodes(env_id, 3000, seed=3, max_episode_steps=200)
     next_obs = torch.as_tensor(np.array([s[2] for e in episodes for s in e]), dtype=torch.float32)
@@ -183,7 +191,8 @@ def sac_networks(variant):
 
 def random_sac_batch(n, dones=None):
     """n random hopper-shaped transitions; without `dones`, a random tenth terminal (drawn last)."""
-    batch = dict(observations=torch.randn(n, 11), actions=torch.rand(n, 3) * 2 - 1, next_observations=torch.randn(n, 11),
+    batch = dict(observations=torch.randn(n, 11), actions=torch.rand(n, 3) * 2 - 1,
+                 next_observations=torch.randn(n, 11),
                  rewards=torch.randn(n))
     batch["dones"] = (torch.rand(n) < 0.1).float() if dones is None else dones
     return batch
@@ -206,7 +215,8 @@ def test_sac_update_lowers_critic_loss_on_a_fixed_batch(variant):
     optimizers = [torch.optim.Adam(m, lr=3e-4) for m in (actor.parameters(), qf.parameters(), [log_alpha])]
     batch = random_sac_batch(256)
     args = variant.Args()
-    losses = [variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, -3.0)["qf_loss"].item() for _ in range(150)]
+    losses = [variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args,
+                                 -3.0)["qf_loss"].item() for _ in range(150)]
     assert np.mean(losses[-10:]) < 0.5 * losses[0], (losses[0], losses[-10:])
     # targets trail by Polyak averaging: target <- target + tau (online - target), after the critic's step
     before = [p.clone() for p in qf_target.parameters()]
@@ -226,7 +236,8 @@ def test_actor_samples_a_tanh_gaussian_with_its_log_density(variant):
     u = mean + log_std.exp() * torch.randn_like(mean)  # the same draw
     torch.testing.assert_close(action, torch.tanh(u))
     # log pi(a|s) = log N(u; mean, std) - sum log(1 - tanh(u)^2), the change of variables a = tanh(u)
-    expected = torch.distributions.Normal(mean, log_std.exp()).log_prob(u).sum(-1) - torch.log(1 - torch.tanh(u) ** 2).sum(-1)
+    expected = torch.distributions.Normal(mean,
+                                          log_std.exp()).log_prob(u).sum(-1) - torch.log(1 - torch.tanh(u) ** 2).sum(-1)
     torch.testing.assert_close(log_prob, expected, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(actor.act(obs), torch.tanh(mean))  # evaluation: the mean action
     with torch.no_grad():  # log std is clamped to [-20, 2], as in the reference code
@@ -256,8 +267,8 @@ def test_sac_critic_fits_the_soft_bellman_target_of_the_smaller_twin(variant):
 
 
 def test_sac_critic_loss_is_the_soft_bellman_error_written_out(variant):
-    """qf_loss = sum over the twins of mean_B (Q_i(s, a) - y)^2, y = r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s')),
-    a' ~ pi(s'), at alpha = e^0.5: the same noise drawn by hand (the first draw of the update)."""
+    """qf_loss = sum over the twins of mean_B (Q_i(s, a) - y)^2, y = r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log
+    pi(a'|s')), a' ~ pi(s'), at alpha = e^0.5: the same noise drawn by hand (the first draw of the update)."""
     torch.manual_seed(0)
     actor, qf, qf_target = sac_networks(variant)
     log_alpha = torch.full((1,), 0.5, requires_grad=True)
@@ -280,13 +291,16 @@ def test_sac_actor_climbs_the_critic_and_the_temperature_tracks_the_entropy_targ
     actor, qf, qf_target = sac_networks(variant)
     batch = random_sac_batch(256, dones=torch.zeros(256))
     args = variant.Args()
-    for target_entropy, direction in ((10.0, 1), (-100.0, -1)):  # above any tanh-Gaussian's entropy in 3 dims, and far below
+    # above any tanh-Gaussian's entropy in 3 dims, and far below
+    for target_entropy, direction in ((10.0, 1), (-100.0, -1)):
         log_alpha = torch.zeros(1, requires_grad=True)
-        optimizers = [torch.optim.Adam(actor.parameters(), lr=1e-3), torch.optim.Adam(qf.parameters(), lr=0.0),  # a frozen critic
+        # a frozen critic
+        optimizers = [torch.optim.Adam(actor.parameters(), lr=1e-3), torch.optim.Adam(qf.parameters(), lr=0.0),
                       torch.optim.Adam([log_alpha], lr=1e-2)]
         for _ in range(30):
             variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, target_entropy)
-        assert direction * log_alpha.item() > 0.2, (target_entropy, log_alpha.item())  # alpha rises when the entropy is below target
+        # alpha rises when the entropy is below target
+        assert direction * log_alpha.item() > 0.2, (target_entropy, log_alpha.item())
     # against the frozen critic at a small temperature, the actor climbs it: min Q at its deterministic action rises
     with torch.no_grad():
         qf.layers[-1].weight.mul_(100)  # a landscape with relief: an untrained critic's values span only about 0.1
@@ -297,7 +311,8 @@ def test_sac_actor_climbs_the_critic_and_the_temperature_tracks_the_entropy_targ
     before = q_of_actor()
     losses = [variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, -3.0)["actor_loss"].item()
               for _ in range(100)]
-    assert q_of_actor() > before + 1.0 and np.mean(losses[-10:]) < losses[0], (before, q_of_actor(), losses[0], losses[-10:])
+    assert q_of_actor() > before + 1.0 and np.mean(losses[-10:]) < losses[0], (before, q_of_actor(), losses[0],
+                                                                               losses[-10:])
 
 
 def test_twin_critics_are_independent(variant):
@@ -321,14 +336,16 @@ def test_rollout_respects_terminations_and_horizon(variant):
     start[:, 0] = torch.tensor([1.25, 1.25, 1.05, 0.85, 3.0, 3.0])  # the last two never fall below 0.7 within 10 steps
     actor = variant.Actor(11, 3)
     out = variant.rollout(actor, model, start, 10, variant.hopper_done, "max-std")
-    assert out["observations"].shape == (6, 10, 11) and out["actions"].shape == (6, 10, 3) and out["mask"].shape == (6, 10)
+    assert out["observations"].shape == (6, 10, 11) and out["actions"].shape == (6, 10,
+                                                                                 3) and out["mask"].shape == (6, 10)
     # from 1.25: heights 1.15 ... 0.65 after 6 steps -> 6 steps taken, the 6th terminal
     steps = out["mask"].sum(1).tolist()
     assert steps == [6, 6, 4, 2, 10, 10]
     for i, n in enumerate(steps):
         assert out["mask"][i, :n].all() and not out["mask"][i, n:].any()
         assert out["dones"][i, n - 1] == (n < 10) and not out["dones"][i, : n - 1].any()
-        assert (out["observations"][i, n:] == out["observations"][i, n - 1]).all()  # frozen at its last state after it ended
+        # frozen at its last state after it ended
+        assert (out["observations"][i, n:] == out["observations"][i, n - 1]).all()
     torch.testing.assert_close(out["next_observations"][:, :, 0], out["observations"][:, :, 0] - 0.1)
 
 
@@ -349,31 +366,39 @@ def test_model_buffer_keeps_the_newest(variant):
     buffer = variant.ModelBuffer(5, 2, 1, "cpu")
     for start in (0, 3):
         n = 3
-        buffer.add(dict(observations=torch.arange(start, start + n).float()[:, None].expand(n, 2), actions=torch.zeros(n, 1),
-                        next_observations=torch.zeros(n, 2), dones=torch.zeros(n, dtype=torch.bool), penalties=torch.zeros(n)))
+        buffer.add(dict(observations=torch.arange(start, start + n).float()[:, None].expand(n, 2),
+                        actions=torch.zeros(n, 1),
+                        next_observations=torch.zeros(n, 2), dones=torch.zeros(n, dtype=torch.bool),
+                        penalties=torch.zeros(n)))
     assert buffer.size == 5
     assert sorted(buffer.data["observations"][:, 0].tolist()) == [1, 2, 3, 4, 5]
     assert set(buffer.sample(100)["observations"][:, 0].tolist()) <= {1, 2, 3, 4, 5}
     # while it fills, it samples only the rows written so far
     filling = variant.ModelBuffer(10, 2, 1, "cpu")
     filling.add(dict(observations=torch.arange(1, 4).float()[:, None].expand(3, 2), actions=torch.zeros(3, 1),
-                     next_observations=torch.zeros(3, 2), dones=torch.zeros(3, dtype=torch.bool), penalties=torch.zeros(3)))
+                     next_observations=torch.zeros(3, 2), dones=torch.zeros(3, dtype=torch.bool),
+                     penalties=torch.zeros(3)))
     assert set(filling.sample(1000)["observations"][:, 0].tolist()) == {1, 2, 3}
 
 
 def test_sac_batch_labels_model_rows_with_the_penalty_and_real_rows_without(variant):
     n = 40  # dataset row i has observation (1000 + i, 0), terminal at every third; its stored rewards are NaN
-    dataset = dict(observations=torch.stack([1000 + torch.arange(n).float(), torch.zeros(n)], 1), actions=torch.zeros(n, 1),
-                   next_observations=torch.full((n, 2), 7.0), terminals=torch.arange(n) % 3 == 0, rewards=torch.full((n,), float("nan")))
-    buffer = variant.ModelBuffer(30, 2, 1, "cpu")  # model row j: observation (-j, 0), penalty 0.1 j, done at every other
+    dataset = dict(observations=torch.stack([1000 + torch.arange(n).float(), torch.zeros(n)], 1),
+                   actions=torch.zeros(n, 1),
+                   next_observations=torch.full((n, 2), 7.0), terminals=torch.arange(n) % 3 == 0,
+                   rewards=torch.full((n,), float("nan")))
+    # model row j: observation (-j, 0), penalty 0.1 j, done at every other
+    buffer = variant.ModelBuffer(30, 2, 1, "cpu")
     j = torch.arange(30)
     buffer.add(dict(observations=torch.stack([-j.float(), torch.zeros(30)], 1), actions=torch.ones(30, 1),
                     next_observations=torch.full((30, 2), 7.0), dones=j % 2 == 0, penalties=0.1 * j))
-    reward_net = lambda sa: 2.0 + sa[:, 2] + sa[:, 1]  # r(s, a) = 2 + a + s[1]: 2 on dataset rows, 3 on model rows (s'[1] = 7)
+    # r(s, a) = 2 + a + s[1]: 2 on dataset rows, 3 on model rows (s'[1] = 7)
+    reward_net = lambda sa: 2.0 + sa[:, 2] + sa[:, 1]
     torch.manual_seed(0)
     batch = variant.sac_batch(dataset, buffer, reward_net, 64, 8, penalty_coef=5.0)
     marker = batch["observations"][:, 0]
-    assert len(marker) == 64 and (marker[:8] >= 1000).all() and (marker[8:] <= 0).all()  # 8 real rows first, then 56 model rows
+    # 8 real rows first, then 56 model rows
+    assert len(marker) == 64 and (marker[:8] >= 1000).all() and (marker[8:] <= 0).all()
     real, model = (marker[:8] - 1000).long(), (-marker[8:]).long()
     torch.testing.assert_close(batch["rewards"][:8], torch.full((8,), 2.0))  # no penalty, and never the NaN rewards
     torch.testing.assert_close(batch["rewards"][8:], 3.0 - 5.0 * 0.1 * model.float())  # r - lambda U
@@ -415,7 +440,8 @@ def test_expert_trajectories(variant, hopper_expert_file):
     assert mask[:, 0].all() and (obs[~mask] == 0).all()
     lengths = mask.sum(1)
     assert (mask == (np.arange(30) < lengths[:, None])).all()  # real steps first, padding after
-    with pytest.raises(SystemExit, match=r"--num-expert-trajs 100000 asked for, but the file has only \d+ trajectories"):
+    with pytest.raises(SystemExit,
+                       match=r"--num-expert-trajs 100000 asked for, but the file has only \d+ trajectories"):
         variant.load_expert_trajectories(hopper_expert_file, "Hopper-v4", 100000, 30)
 
 
@@ -443,7 +469,8 @@ def test_expert_trajectories_count_a_last_episode_without_an_end_flag(variant, t
 
 
 def run_script(name, *flags, timeout=300):
-    return subprocess.run([sys.executable, f"{name}.py", *flags], cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=ONE_THREAD)
+    return subprocess.run([sys.executable, f"{name}.py", *flags], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, env=ONE_THREAD)
 
 
 def read_progress(run_root):
@@ -453,10 +480,13 @@ def read_progress(run_root):
 
 
 @pytest.mark.parametrize("leader", ["pal", "ral"])
-def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_file, hopper_expert_file, world_model_file):
-    out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
+def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_file, hopper_expert_file,
+                                             world_model_file):
+    out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path",
+                     hopper_expert_file,
                      "--world-model-path", world_model_file, "--leader", leader, "--output-dir", str(tmp_path), *SMOKE,
-                     *(["--expert-start-ratio", "0.5", "--penalty-members", "elites"] if leader == "ral" else []))  # RAL's runs also branch from expert states
+                     # RAL's runs also branch from expert states
+                     *(["--expert-start-ratio", "0.5", "--penalty-members", "elites"] if leader == "ral" else []))
     assert out.returncode == 0, out.stderr[-3000:]
     run_dir, rows = read_progress(tmp_path)
     assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["sac_updates"]) == 20
@@ -466,49 +496,60 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     with open(os.path.join(run_dir, "args.json")) as f:
         saved = json.load(f)
     assert saved["penalty_members"] == ("elites" if leader == "ral" else "all")
-    assert saved["leader"] == leader and saved["expert_start_ratio"] == (0.5 if leader == "ral" else 0.0) and saved["rollout_length"] == 43 and saved["penalty"] == "max-std"  # task defaults resolved
-    assert saved["reward_steps"] == ({"rankirl_ml": 10}.get(variant.__name__, 50) if leader == "pal" else 5)  # the loss's schedule
+    assert saved["leader"] == leader and saved["expert_start_ratio"] == (0.5 if leader == "ral" else 0.0)
+    assert saved["rollout_length"] == 43 and saved["penalty"] == "max-std"  # task defaults resolved
+    # the loss's schedule
+    assert saved["reward_steps"] == ({"rankirl_ml": 10}.get(variant.__name__, 50) if leader == "pal" else 5)
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
-    assert {"actor", "qf", "qf_target", "reward_net", "actor_optimizer", "q_optimizer", "alpha_optimizer", "reward_optimizer"} <= set(checkpoint)
+    assert {"actor", "qf", "qf_target", "reward_net", "actor_optimizer", "q_optimizer", "alpha_optimizer",
+            "reward_optimizer"} <= set(checkpoint)
     assert "final normalized score" in out.stdout.strip().splitlines()[-1]
     assert sum(line.startswith("iter ") and "min left" in line for line in out.stdout.splitlines()) == 2
 
 
 def test_reward_every_expert_starts_and_ral_pairing(tmp_path, hopper_file, hopper_expert_file, world_model_file):
     """RAL, reward steps every 2nd iteration, half the branches from expert states, h = 1 (so each buffer row is a
-    start state), evaluations every 2nd iteration and at the last. The main loop is the same line for line in all three scripts (test_scripts.py), so one runs it."""
+    start state), evaluations every 2nd iteration and at the last. The main loop is the same line for line in all
+    three scripts (test_scripts.py), so one runs it."""
     v = load_script("rankirl_rank")
     n_trajs, batch = 5, 128
     flags = ["--iterations", "3", "--policy-steps", "5", "--rollout-batch-size", str(batch), "--rollout-length", "1",
              "--eval-every", "2", "--eval-episodes", "1", "--num-expert-trajs", str(n_trajs), "--no-cuda"]
-    out = run_script("rankirl_rank", "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
-                     "--world-model-path", world_model_file, "--output-dir", str(tmp_path), "--leader", "ral", "--reward-every", "2",
+    out = run_script("rankirl_rank", "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path",
+                     hopper_expert_file,
+                     "--world-model-path", world_model_file, "--output-dir", str(tmp_path), "--leader", "ral",
+                     "--reward-every", "2",
                      "--expert-start-ratio", "0.5", *flags)
     assert out.returncode == 0, out.stderr[-3000:]
     run_dir, rows = read_progress(tmp_path)
     assert [int(r["iteration"]) for r in rows] == [2, 3]  # every --eval-every 2, and the last iteration whatever it is
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
-    # reward steps on iterations 1 and 3 only: two rollouts in RAL's history; iteration 2 logs iteration 1's reward figures
+    # reward steps on iterations 1 and 3 only: two rollouts in RAL's history; iteration 2 logs iteration 1's reward
+    # figures
     history = checkpoint["agent_history"]
     assert len(history) == 2
-    reward_logs = [line.split("| reward ")[1].split(" |")[0] for line in out.stdout.splitlines() if line.startswith("iter ")]
+    reward_logs = [line.split("| reward ")[1].split(" |")[0] for line in out.stdout.splitlines()
+                   if line.startswith("iter ")]
     assert len(reward_logs) == 3 and reward_logs[1] == reward_logs[0] != reward_logs[2]
     # RAL pairs history row j with expert trajectory j % N: each rollout's row i starts from expert i's first state
-    expert_obs, _, expert_mask = (torch.as_tensor(x) for x in v.load_expert_trajectories(hopper_expert_file, "Hopper-v4", n_trajs, 200))
+    expert = v.load_expert_trajectories(hopper_expert_file, "Hopper-v4", n_trajs, 200)
+    expert_obs, _, expert_mask = (torch.as_tensor(x) for x in expert)
     obs_dim = expert_obs.shape[-1]
     for agent_sa, agent_mask in history:
         assert agent_sa.shape[:2] == (n_trajs, 200) and agent_mask[:, 0].all()
         torch.testing.assert_close(agent_sa[:, 0, :obs_dim], expert_obs[:, 0], rtol=0, atol=0)
     # branch starts: per iteration, batch / 2 dataset states, then batch / 2 states of the expert's trajectories
     starts = checkpoint["model_buffer"]["observations"].reshape(3, batch, obs_dim)
-    dataset_states, expert_states = v.load_dataset(hopper_file, "Hopper-v4")["observations"], expert_obs[expert_mask].numpy()
+    dataset_states, expert_states = v.load_dataset(hopper_file,
+                                                   "Hopper-v4")["observations"], expert_obs[expert_mask].numpy()
 
     def rows_in(rows, table):
         return all((table == row).all(1).any() for row in rows.numpy())
 
     assert rows_in(starts[:, : batch // 2].reshape(-1, obs_dim), dataset_states)
     assert rows_in(starts[:, batch // 2 :].reshape(-1, obs_dim), expert_states)
-    assert not rows_in(starts[:, batch // 2 :].reshape(-1, obs_dim)[:1], dataset_states)  # the two sources do not overlap here
+    # the two sources do not overlap here
+    assert not rows_in(starts[:, batch // 2 :].reshape(-1, obs_dim)[:1], dataset_states)
 
 
 COUNT_ENV_STEPS = """
@@ -524,8 +565,10 @@ runpy.run_path(sys.argv[0], run_name="__main__")
 
 def test_the_real_env_is_stepped_only_by_the_evaluations(tmp_path, hopper_file, hopper_expert_file, world_model_file):
     """The offline premise for the environment: every real step belongs to an evaluation episode."""
-    out = subprocess.run([sys.executable, "-c", COUNT_ENV_STEPS, "rankirl_ml.py", "--env", "hopper", "--dataset-path", hopper_file,
-                          "--expert-dataset-path", hopper_expert_file, "--world-model-path", world_model_file, "--output-dir", str(tmp_path), *SMOKE],
+    out = subprocess.run([sys.executable, "-c", COUNT_ENV_STEPS, "rankirl_ml.py", "--env", "hopper", "--dataset-path",
+                          hopper_file,
+                          "--expert-dataset-path", hopper_expert_file, "--world-model-path", world_model_file,
+                          "--output-dir", str(tmp_path), *SMOKE],
                          cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
     assert out.returncode == 0, out.stderr[-3000:]
     steps = int(out.stderr.split("real env steps: ")[1].split()[0])
@@ -535,7 +578,8 @@ def test_the_real_env_is_stepped_only_by_the_evaluations(tmp_path, hopper_file, 
 
 
 def test_trains_the_world_model_when_missing(tmp_path, hopper_file, hopper_expert_file):
-    out = run_script("rankirl_ml", "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
+    out = run_script("rankirl_ml", "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path",
+                     hopper_expert_file,
                      "--world-model-max-epochs", "1", "--output-dir", str(tmp_path), *SMOKE)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "training one with world_model.py" in out.stdout
@@ -563,32 +607,40 @@ def _clean_error(out, *needles):
 
 def test_bad_input_gives_clean_errors(tmp_path, hopper_file, hopper_expert_file, world_model_file):
     base = ["--env", "hopper", "--dataset-path", hopper_file, "--output-dir", str(tmp_path), *SMOKE]
-    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", str(tmp_path / "no_expert.hdf5"), "--world-model-path", world_model_file),
+    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", str(tmp_path / "no_expert.hdf5"),
+                            "--world-model-path", world_model_file),
                  "no_expert.hdf5", "no such file")
-    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path", world_model_file,
+    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path",
+                            world_model_file,
                             "--num-expert-trajs", "100000"), "--num-expert-trajs 100000", "has only")
     wm = load_script("world_model")
     other = str(tmp_path / "walker.pt")
-    wm.save_world_model(other, wm.GaussianEnsemble(17, 6, hidden_dim=8), config=dict(obs_dim=17, act_dim=6, num_members=7, num_elites=5,
+    wm.save_world_model(other, wm.GaussianEnsemble(17, 6, hidden_dim=8), config=dict(obs_dim=17, act_dim=6,
+                                                                                     num_members=7, num_elites=5,
                         hidden_dim=8, num_layers=4), env="walker2d")
     _clean_error(run_script("rankirl_ml", *base, "--rollout-length", "0"), "--rollout-length 0", "at least 1")
     _clean_error(run_script("rankirl_ml", *base, "--real-ratio", "1.5"), "--real-ratio 1.5")
     _clean_error(run_script("rankirl_ml", *base, "--expert-start-ratio", "-0.1"), "--expert-start-ratio -0.1", "[0, 1)")
-    for flag in ("--eval-every", "--save-every", "--reward-every"):  # counts a modulo divides by: a 0 must not reach the loop
+    # counts a modulo divides by: a 0 must not reach the loop
+    for flag in ("--eval-every", "--save-every", "--reward-every"):
         _clean_error(run_script("rankirl_rank", *base, flag, "0"), f"{flag} 0", "at least 1")
     _clean_error(run_script("rankirl_ml_rank", *base, "--reward-patience", "-1"), "--reward-patience -1", "at least 0")
-    _clean_error(run_script("rankirl_ml", *base, "--reward-l2", "-0.5"), "--reward-l2 -0.5", "at least 0")  # no minimum: unbounded
+    # no minimum: unbounded
+    _clean_error(run_script("rankirl_ml", *base, "--reward-l2", "-0.5"), "--reward-l2 -0.5", "at least 0")
     _clean_error(run_script("rankirl_ml_rank", *base, "--rank-coef", "-1"), "--rank-coef -1.0", "at least 0")
-    _clean_error(run_script("rankirl_ml", *base, "--cuda-graph-updates", "5"), "--cuda-graph-updates 5", "needs a CUDA device")  # SMOKE: --no-cuda
+    _clean_error(run_script("rankirl_ml", *base, "--cuda-graph-updates", "5"), "--cuda-graph-updates 5",
+                 "needs a CUDA device")  # SMOKE: --no-cuda
     _clean_error(run_script("rankirl_rank", *base, "--cuda-graph-updates", "-1"), "--cuda-graph-updates -1")
     for script in ("rankirl_rank", "rankirl_ml_rank"):
         _clean_error(run_script(script, *base, "--rank-levels", "1"), "--rank-levels 1", "at least 2")
     base[base.index("--num-expert-trajs") + 1] = "3"
-    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path", other),
+    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path",
+                            other),
                  "walker.pt", "walker2d", "not hopper")
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"not a checkpoint")
-    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path", str(corrupt)),
+    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path",
+                            str(corrupt)),
                  "corrupt.pt", "not a rankirl world model")
 
 
@@ -602,22 +654,28 @@ def _cuda_sac_run(variant, graph_updates: int, replays: int, graph: bool):
     captured graph's warm-up and replays"""
     device = torch.device("cuda")
     torch.manual_seed(0)
-    dataset = dict(observations=torch.randn(1000, 11, device=device), actions=torch.rand(1000, 3, device=device) * 2 - 1,
-                   next_observations=torch.randn(1000, 11, device=device), terminals=(torch.rand(1000, device=device) < 0.05).float())
+    dataset = dict(observations=torch.randn(1000, 11, device=device),
+                   actions=torch.rand(1000, 3, device=device) * 2 - 1,
+                   next_observations=torch.randn(1000, 11, device=device),
+                   terminals=(torch.rand(1000, device=device) < 0.05).float())
     buffer = variant.ModelBuffer(5000, 11, 3, device)
-    buffer.add(dict(observations=torch.randn(3000, 11, device=device), actions=torch.rand(3000, 3, device=device) * 2 - 1,
+    buffer.add(dict(observations=torch.randn(3000, 11, device=device),
+                    actions=torch.rand(3000, 3, device=device) * 2 - 1,
                     next_observations=torch.randn(3000, 11, device=device), dones=torch.zeros(3000, device=device),
                     penalties=torch.rand(3000, device=device)))
-    actor, qf, qf_target = variant.Actor(11, 3).to(device), variant.TwinQ(11, 3).to(device), variant.TwinQ(11, 3).to(device)
+    actor, qf, qf_target = variant.Actor(11, 3).to(device), variant.TwinQ(11,
+                                                                          3).to(device), variant.TwinQ(11, 3).to(device)
     qf_target.load_state_dict(qf.state_dict())
     reward_net = variant.RewardNet(11, 3).to(device).eval()
     log_alpha = torch.zeros(1, device=device, requires_grad=True)
-    optimizers = [torch.optim.Adam(m, lr=3e-4, fused=True, capturable=True) for m in (actor.parameters(), qf.parameters(), [log_alpha])]
+    optimizers = [torch.optim.Adam(m, lr=3e-4, fused=True, capturable=True) for m in (actor.parameters(),
+                                                                                      qf.parameters(), [log_alpha])]
     args = variant.Args()
 
     def policy_updates(n):
         for _ in range(n):
-            info = variant.sac_update(variant.sac_batch(dataset, buffer, reward_net, 256, 12, 1.0), actor, qf, qf_target, log_alpha,
+            info = variant.sac_update(variant.sac_batch(dataset, buffer, reward_net, 256, 12, 1.0), actor, qf,
+                                      qf_target, log_alpha,
                                       *optimizers, args, -3.0)
         return info
 
@@ -628,7 +686,7 @@ def _cuda_sac_run(variant, graph_updates: int, replays: int, graph: bool):
     else:
         info = policy_updates((1 + replays) * graph_updates)
     torch.cuda.synchronize()
-    return info, [p.detach().clone() for p in list(actor.parameters()) + list(qf.parameters()) + list(qf_target.parameters())]
+    return info, [p.detach().clone() for m in (actor, qf, qf_target) for p in m.parameters()]
 
 
 @needs_cuda
@@ -636,7 +694,8 @@ def _cuda_sac_run(variant, graph_updates: int, replays: int, graph: bool):
 def test_cuda_graph_sac_updates_match_eager_ones(variant, replays):
     """A 10-update graph's warm-up and replays are the updates, batches and noise of as many eager updates: the same
     losses (the warm-up's until a replay) and weights."""
-    (info_eager, params_eager), (info_graph, params_graph) = (_cuda_sac_run(variant, 10, replays, graph) for graph in (False, True))
+    (info_eager, params_eager), (info_graph, params_graph) = (_cuda_sac_run(variant, 10, replays,
+                                                                            graph) for graph in (False, True))
     for key in info_eager:
         assert torch.allclose(info_eager[key], info_graph[key], rtol=1e-4, atol=1e-5), key
     for a, b in zip(params_eager, params_graph):
@@ -646,14 +705,17 @@ def test_cuda_graph_sac_updates_match_eager_ones(variant, replays):
 @needs_cuda
 def test_cuda_smoke_run_with_cuda_graphs(variant, tmp_path, hopper_file, hopper_expert_file, world_model_file):
     cuda_smoke = [a for a in SMOKE if a != "--no-cuda"] + ["--cuda", "--cuda-graph-updates", "5"]
-    out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
+    out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path",
+                     hopper_expert_file,
                      "--world-model-path", world_model_file, "--output-dir", str(tmp_path), *cuda_smoke)
     assert out.returncode == 0, out.stderr[-3000:]
     _, rows = read_progress(tmp_path)
     assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["sac_updates"]) == 20
     assert all(np.isfinite(float(r["normalized_score"])) for r in rows)
-    out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
-                     "--world-model-path", world_model_file, "--output-dir", str(tmp_path / "bad"), *cuda_smoke[:-1], "3")
+    out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path",
+                     hopper_expert_file,
+                     "--world-model-path", world_model_file, "--output-dir", str(tmp_path / "bad"), *cuda_smoke[:-1],
+                     "3")
     _clean_error(out, "--cuda-graph-updates 3", "must divide --policy-steps 10")
 
 
@@ -693,13 +755,90 @@ def test_a_crash_while_saving_leaves_the_previous_files_intact(variant, tmp_path
         assert list(csv.DictReader(f)) == [{"iteration": "1", "eval_return": "5.0"}]
 
 
+def _checkpoint_of_a_cpu_run(variant, tmp_path, capturable: bool) -> dict:
+    """save_run's checkpoint of a CPU run whose SAC optimizer has stepped once (fused Adam, as the variants')."""
+    torch.manual_seed(0)
+    actor = variant.Actor(11, 3)
+    optimizer = torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True, capturable=capturable)
+    actor(torch.randn(8, 11))[0].sum().backward()
+    optimizer.step()
+    path = str(tmp_path / "checkpoint.pt")
+    variant.save_run(path, dict(actor=actor, actor_optimizer=optimizer), torch.zeros(1),
+                     variant.ModelBuffer(4, 11, 3, "cpu"),
+                     torch.device("cpu"), agent_history=[], reward_info=dict(steps=1))
+    return torch.load(path, weights_only=False)
+
+
+def _restore(variant, checkpoint, device, capturable: bool):
+    actor = variant.Actor(11, 3)
+    optimizer = torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True, capturable=capturable)
+    variant.restore_run(checkpoint, dict(actor=actor, actor_optimizer=optimizer), torch.zeros(1),
+                        variant.ModelBuffer(4, 11, 3, "cpu"), device)
+    return optimizer
+
+
+@pytest.mark.parametrize("saved, now", [(False, True), (True, False)])
+def test_a_resume_keeps_the_optimizers_capturable_of_this_runs_cuda_graph_flag(variant, tmp_path, saved, now):
+    """--cuda-graph-updates is not part of a run's identity: a run resumed with graphs after one without needs
+    capturable optimizers (a restored capturable=False fails the first capture), and the other way round eager ones."""
+    checkpoint = _checkpoint_of_a_cpu_run(variant, tmp_path, capturable=saved)
+    optimizer = _restore(variant, checkpoint, torch.device("cpu"), capturable=now)
+    assert [group["capturable"] for group in optimizer.param_groups] == [now]
+    assert torch.equal(optimizer.state_dict()["state"][0]["exp_avg"],
+                       checkpoint["actor_optimizer"]["state"][0]["exp_avg"])
+
+
+def test_a_cpu_run_resumed_on_cuda_keeps_cudas_own_rng(variant, tmp_path, monkeypatch):
+    """A CPU run's checkpoint has no CUDA RNG state (torch.cuda.set_rng_state(None) raises): resumed where CUDA is,
+    CUDA's generator stays as seeded; a CUDA run's saved state is restored. (A device switch is not exact: another
+    device draws other numbers.)"""
+    restored = []
+    monkeypatch.setattr(variant.torch.cuda, "set_rng_state", restored.append)
+    checkpoint = _checkpoint_of_a_cpu_run(variant, tmp_path, capturable=False)
+    assert checkpoint["rng"]["cuda"] is None
+    _restore(variant, checkpoint, torch.device("cuda"), capturable=False)  # nothing else touches the device here
+    assert restored == []
+    checkpoint["rng"]["cuda"] = state = torch.zeros(16, dtype=torch.uint8)
+    _restore(variant, checkpoint, torch.device("cuda"), capturable=False)
+    assert len(restored) == 1 and restored[0] is state
+
+
+def test_a_rollout_enters_the_model_buffer_through_one_index(variant):
+    """add_rollout keeps each branch's steps up to its end, as the boolean mask would, with one nonzero (one sync on
+    CUDA) for its five tensors instead of one each."""
+    torch.manual_seed(0)
+    rollout = dict(observations=torch.randn(6, 4, 11), actions=torch.rand(6, 4, 3),
+                   next_observations=torch.randn(6, 4, 11),
+                   dones=torch.rand(6, 4) < 0.3, penalties=torch.rand(6, 4), mask=torch.rand(6, 4) < 0.7)
+    buffer, reference = variant.ModelBuffer(40, 11, 3, "cpu"), variant.ModelBuffer(40, 11, 3, "cpu")
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as profile:
+        kept = buffer.add_rollout(rollout)
+    reference.add({k: v[rollout["mask"]] for k, v in rollout.items() if k != "mask"})
+    assert sum(e.count for e in profile.key_averages() if e.key == "aten::nonzero") == 1
+    assert (buffer.size, buffer.position) == (reference.size, reference.position) == (int(rollout["mask"].sum()),) * 2
+    for k in reference.data:
+        assert torch.equal(buffer.data[k], reference.data[k]) and torch.equal(kept[k], rollout[k][rollout["mask"]]), k
+
+
+def test_cuda_graph_updates_must_leave_a_capturing_iteration_a_replay(variant, monkeypatch):
+    """A graph's warm-up runs its K updates eagerly, and each new buffer size recaptures: with K above half of
+    --policy-steps an iteration that captures would replay nothing."""
+    monkeypatch.setattr(variant.torch.cuda, "is_available", lambda: True)
+    assert variant.resolve(variant.Args(cuda_graph_updates=50, policy_steps=100)).cuda_graph_updates == 50
+    for k in (100,):
+        with pytest.raises(SystemExit, match=f"--cuda-graph-updates {k}: at most half of --policy-steps 100"):
+            variant.resolve(variant.Args(cuda_graph_updates=k, policy_steps=100))
+
+
 def test_progress_csv_keeps_rows_from_before_a_new_column(variant, tmp_path):
     # a run resumed from an older checkpoint carries progress rows without the columns added since
     path = str(tmp_path / "progress.csv")
-    variant.write_csv(path, [dict(iteration=5, eval_return=1.5), dict(iteration=10, eval_return=2.5, episode_length=7.0)])
+    variant.write_csv(path, [dict(iteration=5, eval_return=1.5), dict(iteration=10, eval_return=2.5,
+                                                                      episode_length=7.0)])
     with open(path) as f:
         rows = list(csv.DictReader(f))
-    assert rows == [dict(iteration="5", eval_return="1.5", episode_length=""), dict(iteration="10", eval_return="2.5", episode_length="7.0")]
+    assert rows == [dict(iteration="5", eval_return="1.5", episode_length=""), dict(iteration="10", eval_return="2.5",
+                                                                                    episode_length="7.0")]
     assert os.listdir(tmp_path) == ["progress.csv"]
 
 
@@ -723,8 +862,8 @@ def test_sac_batch_draws_every_dataset_row_and_labels_without_a_graph(variant):
 
 
 def test_expert_trajectories_split_at_timeouts(variant, tmp_path):
-    """Episodes cut by a time limit end at their timeout flag, as terminated ones at their terminal flag; padding is 0 in
-    the actions as in the observations."""
+    """Episodes cut by a time limit end at their timeout flag, as terminated ones at their terminal flag; padding is 0
+    in the actions as in the observations."""
     episodes = collect_episodes("Hopper-v4", 200, seed=4, max_episode_steps=7)
     path = str(write_d4rl(tmp_path / "expert.hdf5", episodes))
     with h5py.File(path, "r") as f:
@@ -754,7 +893,8 @@ calls, batches, update_reward, sac_batch = [], [], ns["update_reward"], ns["sac_
 
 def recording_update(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args):
     history = torch.cat([sa for sa, _ in ns["agent_history"]])
-    rows = [next(j for j in range(len(history)) if torch.equal(history[j], row)) for row in agent_sa]  # which history row each is
+    # which history row each is
+    rows = [next(j for j in range(len(history)) if torch.equal(history[j], row)) for row in agent_sa]
     paired = [torch.equal(expert_sa[i], ns["expert_sa"][j % len(ns["expert_sa"])]) for i, j in enumerate(rows)]
     calls.append(dict(steps=steps, patience=patience, history=len(history), rows=rows, paired=paired))
     return update_reward(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args)
@@ -769,16 +909,21 @@ json.dump(dict(calls=calls, batches=sorted(set(batches))), open(out, "w"))
 """
 
 
-def test_ral_reward_steps_pair_each_history_rollout_with_its_expert(tmp_path, hopper_file, hopper_expert_file, world_model_file):
-    """RAL's reward update, as the main loop calls it: --reward-steps fixed steps (no early stopping) on N rows drawn from
-    every rollout so far (not only the first), each paired with the expert trajectory it started from (history row j
-    with expert j % N); SAC's batches hold int(batch_size * real_ratio) dataset rows."""
+def test_ral_reward_steps_pair_each_history_rollout_with_its_expert(tmp_path, hopper_file, hopper_expert_file,
+                                                                    world_model_file):
+    """RAL's reward update, as the main loop calls it: --reward-steps fixed steps (no early stopping) on N rows drawn
+    from every rollout so far (not only the first), each paired with the expert trajectory it started from (history
+    row j with expert j % N); SAC's batches hold int(batch_size * real_ratio) dataset rows."""
     n_trajs = 5
-    out = subprocess.run([sys.executable, "-c", RECORD_REWARD_UPDATES, "rankirl_rank.py", str(tmp_path / "calls.json"), "--env", "hopper",
-                          "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file, "--world-model-path", world_model_file,
+    out = subprocess.run([sys.executable, "-c", RECORD_REWARD_UPDATES, "rankirl_rank.py", str(tmp_path / "calls.json"),
+                          "--env", "hopper",
+                          "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
+                          "--world-model-path", world_model_file,
                           "--output-dir", str(tmp_path), "--leader", "ral", "--iterations", "4", "--policy-steps", "2",
-                          "--rollout-batch-size", "32", "--rollout-length", "2", "--eval-every", "4", "--eval-episodes", "1",
-                          "--num-expert-trajs", str(n_trajs), "--reward-horizon", "30", "--real-ratio", "0.25", "--no-cuda"],
+                          "--rollout-batch-size", "32", "--rollout-length", "2", "--eval-every", "4", "--eval-episodes",
+                          "1",
+                          "--num-expert-trajs", str(n_trajs), "--reward-horizon", "30", "--real-ratio", "0.25",
+                          "--no-cuda"],
                          cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
     assert out.returncode == 0, out.stderr[-3000:]
     recorded = json.load(open(tmp_path / "calls.json"))
@@ -800,10 +945,12 @@ def test_ral_reward_steps_pair_each_history_rollout_with_its_expert(tmp_path, ho
 def test_task_defaults_resolve_per_env_and_dataset(tmp_path, env, dataset, leader, expected):
     """The flags left to their per-task defaults, as args.json records them (written before any data is read: here the
     run stops at its missing dataset)."""
-    out = run_script("rankirl_rank", "--env", env, "--dataset", dataset, "--leader", leader, "--dataset-path", str(tmp_path / "none.hdf5"),
+    out = run_script("rankirl_rank", "--env", env, "--dataset", dataset, "--leader", leader, "--dataset-path",
+                     str(tmp_path / "none.hdf5"),
                      "--output-dir", str(tmp_path), "--no-cuda")
     _clean_error(out, "none.hdf5", "no such file")
     (run_dir,) = os.listdir(tmp_path)
     with open(tmp_path / run_dir / "args.json") as f:
         saved = json.load(f)
-    assert (saved["rollout_length"], saved["penalty_coef"], saved["penalty"], saved["reward_steps"], saved["eval_env_id"]) == expected
+    assert (saved["rollout_length"], saved["penalty_coef"], saved["penalty"], saved["reward_steps"],
+            saved["eval_env_id"]) == expected

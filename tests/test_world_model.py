@@ -211,7 +211,8 @@ def test_standardized_inputs_are_clipped():
 
 def test_weights_are_vectorized():
     model = wm.GaussianEnsemble(11, 3, num_members=7)
-    assert [tuple(l.weight.shape) for l in model.layers] == [(7, 14, 200), (7, 200, 200), (7, 200, 200), (7, 200, 200), (7, 200, 22)]
+    assert [tuple(l.weight.shape) for l in model.layers] == [(7, 14, 200), (7, 200, 200), (7, 200, 200), (7, 200, 200),
+                                                             (7, 200, 22)]
     assert not any(isinstance(m, torch.nn.Linear) for m in model.modules())
 
 
@@ -233,7 +234,8 @@ def test_fit_lowers_nll_and_beats_no_change_baseline(fitted):
     model, result = fitted
     assert result["train_nll"][-1] < result["train_nll"][0] - 1.0
     test = collect_episodes("Hopper-v4", 1500, seed=123)
-    obs, act, next_obs = (torch.as_tensor(np.array(x), dtype=torch.float32) for x in list(zip(*[s for e in test for s in e]))[:3])
+    obs, act, next_obs = (torch.as_tensor(np.array(x),
+                                          dtype=torch.float32) for x in list(zip(*[s for e in test for s in e]))[:3])
     mse = wm.holdout_mse(model, obs, act, next_obs - obs)
     baseline = ((next_obs - obs) ** 2).mean()  # "nothing changes": s' = s, same per-dim mean as holdout_mse
     elites = model.elites
@@ -252,21 +254,25 @@ def test_each_member_keeps_its_best_holdout_weights(fitted, hopper_file):
     torch.manual_seed(0)  # replay the fixture's draws: the model's init, then the holdout split
     wm.GaussianEnsemble(11, 3)
     holdout = torch.randperm(len(obs))[: result["holdout_size"]]
-    mse = wm.holdout_mse(model, obs[holdout], act[holdout], torch.as_tensor(data["next_observations"])[holdout] - obs[holdout])
-    torch.testing.assert_close(mse, torch.tensor(result["holdout_mse"]))  # the weights are those of each member's best epoch
+    mse = wm.holdout_mse(model, obs[holdout], act[holdout],
+                         torch.as_tensor(data["next_observations"])[holdout] - obs[holdout])
+    # the weights are those of each member's best epoch
+    torch.testing.assert_close(mse, torch.tensor(result["holdout_mse"]))
     assert result["epochs"] > 1
 
 
 def test_training_stops_after_patience_epochs_without_a_gain(hopper_file):
     data = first_rows(hopper_file, 600)
-    result = wm.fit_world_model(wm.GaussianEnsemble(11, 3, hidden_dim=16), data, fit_args(max_epochs=50, patience=2, learning_rate=0.0), "cpu")
+    result = wm.fit_world_model(wm.GaussianEnsemble(11, 3, hidden_dim=16), data,
+                                fit_args(max_epochs=50, patience=2, learning_rate=0.0), "cpu")
     assert result["epochs"] == 2  # no step moves the weights: no member ever gains 1%, so it stops at the patience
 
 
 def test_save_load_predict_round_trip(tmp_path, fitted):
     model, result = fitted
     path = str(tmp_path / "wm" / "hopper.pt")
-    wm.save_world_model(path, model, config=dict(obs_dim=11, act_dim=3, num_members=7, num_elites=5, hidden_dim=200, num_layers=4),
+    wm.save_world_model(path, model, config=dict(obs_dim=11, act_dim=3, num_members=7, num_elites=5, hidden_dim=200,
+                                                 num_layers=4),
                         env="hopper", elites=model.elites.tolist(), holdout_mse=result["holdout_mse"])
     assert os.listdir(tmp_path / "wm") == ["hopper.pt"]
     loaded = wm.load_world_model(path, "hopper", 11, 3, "cpu")
@@ -294,17 +300,21 @@ def test_rewards_are_never_read(tmp_path, hopper_episodes):
 
 def test_cli_end_to_end(tmp_path, hopper_file):
     save = tmp_path / "model.pt"
-    out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(save),
+    out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file,
+                          "--save-path", str(save),
                           "--max-epochs", "2", "--no-cuda", "--output-dir", str(tmp_path / "runs")],
                          cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
     assert out.returncode == 0, out.stderr
     lines = out.stdout.strip().splitlines()
     epochs = [line for line in lines if line.startswith("epoch ")]
     # at --max-epochs 2: after epoch 1, one more (early stopping's 5 would be later); after epoch 2, none
-    assert len(epochs) == 2 and "stops in 1-1 epochs, at most" in epochs[0] and epochs[1].endswith("stops in 0-0 epochs, at most 0.0 min left")
-    assert lines[-1].endswith(f"saved {save}") and "holdout mse" in lines[-1] and "of the targets' variance" in lines[-1]
+    assert len(epochs) == 2 and "stops in 1-1 epochs, at most" in epochs[0]
+    assert epochs[1].endswith("stops in 0-0 epochs, at most 0.0 min left")
+    assert lines[-1].endswith(f"saved {save}") and "holdout mse" in lines[-1]
+    assert "of the targets' variance" in lines[-1]
     checkpoint = torch.load(save, weights_only=True)
-    assert {"state_dict", "config", "env", "dataset_path", "elites", "holdout_mse", "holdout_target_variance", "args"} <= set(checkpoint)
+    assert {"state_dict", "config", "env", "dataset_path", "elites", "holdout_mse", "holdout_target_variance",
+            "args"} <= set(checkpoint)
     assert len(checkpoint["holdout_mse"]) == 7 and len(checkpoint["elites"]) == 5
     events = [f for root, _, files in os.walk(tmp_path / "runs") for f in files if f.startswith("events.out.tfevents")]
     assert events
@@ -312,10 +322,13 @@ def test_cli_end_to_end(tmp_path, hopper_file):
 
 def test_cli_bad_input_is_one_clean_line(tmp_path, hopper_file):
     for flags, needle in [(["--dataset-path", str(tmp_path / "nope.hdf5")], "nope.hdf5: no such file"),
-                          (["--dataset-path", hopper_file, "--num-elites", "8"], "--num-elites 8 is more than --num-members 7"),
+                          (["--dataset-path", hopper_file, "--num-elites", "8"],
+                           "--num-elites 8 is more than --num-members 7"),
                           # a bad flag is caught before any data is looked for
-                          (["--dataset-path", str(tmp_path / "nope.hdf5"), "--num-elites", "8"], "--num-elites 8 is more than")]:
-        out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", *flags, "--no-cuda", "--output-dir", str(tmp_path)],
+                          (["--dataset-path", str(tmp_path / "nope.hdf5"), "--num-elites", "8"],
+                           "--num-elites 8 is more than")]:
+        out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", *flags, "--no-cuda", "--output-dir",
+                              str(tmp_path)],
                              cwd=ROOT, capture_output=True, text=True, timeout=120, env=ONE_THREAD)
         assert out.returncode != 0 and "Traceback" not in out.stderr
         assert needle in out.stderr.strip().splitlines()[-1]
@@ -328,13 +341,15 @@ def test_cli_on_cuda_trains_and_its_model_loads_on_cpu(tmp_path, hopper_file):
     mse = {}
     for flag in ("--cuda", "--no-cuda"):
         save = tmp_path / f"model{flag}.pt"
-        out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", str(save),
+        out = subprocess.run([sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file,
+                              "--save-path", str(save),
                               "--max-epochs", "1", flag, "--output-dir", str(tmp_path / "runs")],
                              cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
         assert out.returncode == 0, out.stderr
         mse[flag] = np.array(torch.load(save, weights_only=True)["holdout_mse"])
     assert np.isfinite(mse["--cuda"]).all() and mse["--cuda"].mean() < 1.5 * mse["--no-cuda"].mean()
-    model = load_script("world_model").load_world_model(str(tmp_path / "model--cuda.pt"), "hopper", 11, 3, torch.device("cpu"))
+    model = load_script("world_model").load_world_model(str(tmp_path / "model--cuda.pt"), "hopper", 11, 3,
+                                                        torch.device("cpu"))
     mean, logvar = model(torch.zeros(4, 11), torch.zeros(4, 3))
     assert mean.device.type == "cpu" and mean.shape == (7, 4, 11) and torch.isfinite(logvar).all()
 
@@ -374,7 +389,8 @@ def test_holdout_mse_is_the_same_in_chunks():
 
 def test_a_gain_counts_only_above_one_percent_and_in_any_member(monkeypatch, hopper_file):
     data = first_rows(hopper_file, 600)
-    for gains, epochs in [([0.995] * 3, 2), ([0.97, 1.0, 1.0], 6)]:  # 0.5% everywhere: stop at patience; one member 3%: go on
+    # 0.5% everywhere: stop at patience; one member 3%: go on
+    for gains, epochs in [([0.995] * 3, 2), ([0.97, 1.0, 1.0], 6)]:
         calls = []
 
         def holdout_mse(model, obs, act, delta, chunk=16384):
@@ -400,13 +416,15 @@ def test_standardization_and_the_reported_scale_come_from_their_splits(hopper_fi
     torch.testing.assert_close(model.input_mean, inputs.mean(0))
     # the scale the MSEs are reported against: the holdout targets' variance, averaged over state dims
     delta = torch.as_tensor(data["next_observations"]) - torch.as_tensor(data["observations"])
-    assert result["holdout_target_variance"] == pytest.approx(delta[holdout].var(0, unbiased=False).mean().item(), rel=1e-5)
+    assert result["holdout_target_variance"] == pytest.approx(delta[holdout].var(0, unbiased=False).mean().item(),
+                                                              rel=1e-5)
 
 
 def test_members_train_on_their_own_bootstrap_resamples(monkeypatch, hopper_file):
     data = first_rows(hopper_file, 1000)
     seen, nll = [], wm.gaussian_nll
-    monkeypatch.setattr(wm, "gaussian_nll", lambda model, obs, act, delta: seen.append(obs.detach()) or nll(model, obs, act, delta))
+    monkeypatch.setattr(wm, "gaussian_nll", lambda model, obs, act,
+                        delta: seen.append(obs.detach()) or nll(model, obs, act, delta))
     wm.fit_world_model(wm.GaussianEnsemble(11, 3, num_members=3, num_elites=2, hidden_dim=16), data,
                        fit_args(max_epochs=1, batch_size=100), "cpu")
     rows = torch.cat(seen, 1)  # [E, rows of the epoch, 11]
@@ -420,7 +438,8 @@ def test_train_nll_is_per_member(hopper_file):
     model = wm.GaussianEnsemble(11, 3, num_members=4, num_elites=2, hidden_dim=16)
     result = wm.fit_world_model(model, data, fit_args(max_epochs=1, learning_rate=0.0), "cpu")
     obs, act = torch.as_tensor(data["observations"]), torch.as_tensor(data["actions"])
-    summed = wm.gaussian_nll(model, obs, act, torch.as_tensor(data["next_observations"]) - obs).item()  # summed over members
+    # summed over members
+    summed = wm.gaussian_nll(model, obs, act, torch.as_tensor(data["next_observations"]) - obs).item()
     assert result["train_nll"][0] == pytest.approx(summed / 4, rel=0.15)
 
 
@@ -442,7 +461,8 @@ def test_find_dataset_uses_a_file_already_in_the_data_dir(tmp_path, hopper_file,
 
     monkeypatch.setattr(wm, "download", no_download)
     assert wm.find_dataset("hopper", "medium-replay", str(tmp_path), None) == str(tmp_path / name)
-    assert wm.find_dataset("hopper", "expert", str(tmp_path), "given.hdf5") == "given.hdf5"  # --dataset-path: taken as it is
+    # --dataset-path: taken as it is
+    assert wm.find_dataset("hopper", "expert", str(tmp_path), "given.hdf5") == "given.hdf5"
 
 
 def test_min_epochs_hold_off_the_stop_and_lower_the_learning_rate_once(monkeypatch, hopper_file, capsys):
