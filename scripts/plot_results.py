@@ -7,8 +7,10 @@ panel per env compares the variants (the paper's figure 2); when the runs cover 
 models trained on medium-replay and on medium-expert), a second row of panels compares the datasets (the paper's
 figure 1: more coverage, better policies), each dataset's curve the mean over all its runs, every variant and
 seed. `--metric eval_return` plots raw returns instead, `--metric episode_length` the evaluation episodes' mean length.
-It also prints each run's final value (the mean of its last three evaluations: single evaluations swing) and
-their mean +- std over seeds per env, dataset and variant.
+It also prints each run's final value (the mean of its last three evaluations: single evaluations swing) and,
+per env, dataset and variant, their mean +- std over seeds and their interquartile mean (IQM) with its 95%
+stratified bootstrap confidence interval (rliable; Agarwal et al., NeurIPS 2021), the statistics that
+scripts/grid.py writes to results.md.
 """
 
 import csv
@@ -33,6 +35,13 @@ class Args:
     """the PNG to write"""
     metric: Literal["normalized_score", "eval_return", "episode_length"] = "normalized_score"
     """the progress.csv column to plot (episode_length: runs of this project since 2026-12-14)"""
+    bootstrap_reps: int = 2000
+    """bootstrap resamples of the IQM's confidence interval"""
+    bootstrap_seed: int = 0
+    """seed of the bootstrap (fixed: the same runs give the same interval)"""
+
+
+BOOTSTRAP_REPS, BOOTSTRAP_SEED, CONFIDENCE = 2000, 0, 0.95  # the defaults, shared with scripts/grid.py
 
 
 def read_run(run_dir: str, metric: str):
@@ -50,6 +59,29 @@ def read_run(run_dir: str, metric: str):
         raise SystemExit(f"error: {path}: no {metric} column, or no rows; pick another --metric")
     iterations, values = np.array([int(r["iteration"]) for r in rows]), np.array([float(r[metric]) for r in rows])
     return env, dataset, parts[1], iterations, values, parts[2]
+
+
+def final_value(values: np.ndarray) -> float:
+    """A run's final value: the mean of its last three evaluations (single evaluations swing)."""
+    return float(np.mean(values[-3:]))
+
+
+def iqm_interval(scores: np.ndarray, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED, confidence: float = CONFIDENCE):
+    """(IQM, lower, upper) of final scores [runs, tasks]: the 25% trimmed mean over all of them, and its percentile
+    confidence interval by rliable's stratified bootstrap (runs resampled within each task)."""
+    from rliable import library, metrics  # arch, scipy, pandas: seconds to import, needed only here
+
+    scores = np.asarray(scores, dtype=np.float64).reshape(len(scores), -1)
+    # rliable's StratifiedBootstrap draws its resamples from numpy's global RNG (not from random_state): seed that,
+    # and put it back afterwards
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        point, interval = library.get_interval_estimates({"runs": scores}, lambda x: np.array([metrics.aggregate_iqm(x)]),
+                                                         reps=reps, confidence_interval_size=confidence)
+    finally:
+        np.random.set_state(state)
+    return float(point["runs"][0]), float(interval["runs"][0, 0]), float(interval["runs"][1, 0])
 
 
 def mean_std(curves):
@@ -70,12 +102,10 @@ def draw(ax, groups, title, metric, unit="seed"):
     ax.legend(fontsize=8)
 
 
-if __name__ == "__main__":
-    args = tyro.cli(Args)
-    runs = [read_run(d, args.metric) for d in args.run_dirs]
+def plot_curves(runs, out: str, metric: str) -> None:
+    """The figure: per env, the variants' curves (and, over several datasets, the datasets' pooled curves)."""
     envs = sorted({r[0] for r in runs})
-    datasets = sorted({r[1] for r in runs})
-    rows = 2 if len(datasets) > 1 else 1
+    rows = 2 if len({r[1] for r in runs}) > 1 else 1
     fig, axes = plt.subplots(rows, len(envs), figsize=(6 * len(envs), 4 * rows), squeeze=False)
     for column, env in enumerate(envs):
         by_variant, by_dataset = defaultdict(list), defaultdict(list)
@@ -83,24 +113,34 @@ if __name__ == "__main__":
             if run_env == env:
                 by_variant[f"{variant}, {dataset}" if rows > 1 else variant].append((iterations, values))
                 by_dataset[f"{dataset} model"].append((iterations, values))
-        draw(axes[0, column], by_variant, f"{env}: variants", args.metric)
+        draw(axes[0, column], by_variant, f"{env}: variants", metric)
         if rows > 1:
-            draw(axes[1, column], by_dataset, f"{env}: world-model coverage (all variants)", args.metric, unit="run")
+            draw(axes[1, column], by_dataset, f"{env}: world-model coverage (all variants)", metric, unit="run")
     fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    fig.savefig(args.out + ".tmp.png", dpi=120)
-    os.replace(args.out + ".tmp.png", args.out)
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    fig.savefig(out + ".tmp.png", dpi=120)
+    plt.close(fig)
+    os.replace(out + ".tmp.png", out)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    runs = [read_run(d, args.metric) for d in args.run_dirs]
+    datasets = sorted({r[1] for r in runs})
+    plot_curves(runs, args.out, args.metric)
     print(f"wrote {args.out} from {len(runs)} runs")
     finals = defaultdict(list)
     for env, dataset, variant, _, values, seed in runs:
-        finals[env, dataset, variant].append((seed, values[-3:].mean()))
+        finals[env, dataset, variant].append((seed, final_value(values)))
     for (env, dataset, variant), seeds in sorted(finals.items()):
         per_seed = ", ".join(f"{value:.1f} (seed {seed})" for seed, value in seeds)
         over_seeds = np.array([value for _, value in seeds])
+        iqm, lower, upper = iqm_interval(over_seeds, args.bootstrap_reps, args.bootstrap_seed)
         print(f"{env} {dataset} {variant}: final {args.metric} {per_seed}; "
-              f"mean {over_seeds.mean():.1f} +- {over_seeds.std():.1f}")
+              f"mean {over_seeds.mean():.1f} +- {over_seeds.std():.1f}; IQM {iqm:.1f} [{lower:.1f}, {upper:.1f}] "
+              f"({CONFIDENCE:.0%} stratified bootstrap CI)")
     if len(datasets) > 1:
-        for env in envs:
+        for env in sorted({r[0] for r in runs}):
             for dataset in datasets:
                 pooled = np.array([value for (e, d, _), seeds in finals.items() if (e, d) == (env, dataset)
                                    for _, value in seeds])
