@@ -797,8 +797,8 @@ def parse_args(argv: List[str]):
     return tyro.cli(Args, args=joined), variant_flags
 
 
-if __name__ == "__main__":
-    args, variant_flags = parse_args(sys.argv[1:])
+def check_args(args: Args) -> None:
+    """Stops with one line on flags that cannot make a grid."""
     for flag in ("variants", "envs", "datasets", "seeds"):
         values = getattr(args, flag)
         if not values or len(set(values)) != len(values):
@@ -813,6 +813,11 @@ if __name__ == "__main__":
     if args.expert_dataset_path and len(args.envs) > 1 and "{env}" not in args.expert_dataset_path:
         raise SystemExit(f"error: --expert-dataset-path {args.expert_dataset_path}: {len(args.envs)} envs need "
                          "{env} in it")
+
+
+if __name__ == "__main__":
+    args, variant_flags = parse_args(sys.argv[1:])
+    check_args(args)
     out = os.path.abspath(args.output_dir)
     world_models, runs = make_specs(args, out, variant_flags)
     counts = [f"{len(getattr(args, f))} {f[:-1]}{'s' * (len(getattr(args, f)) > 1)}"

@@ -5,6 +5,7 @@
 #
 #   bash scripts/local_slurm.sh start   # prints `export SLURM_CONF=...` on stdout as its last line, logs on stderr
 #   bash scripts/local_slurm.sh stop
+#   bash scripts/local_slurm.sh status  # exit status 0 when it runs and takes jobs
 #   bash scripts/local_slurm.sh env     # prints the export line only
 #
 # Its configuration, state, spool and logs live in $RANKIRL_SLURM_DIR (default /tmp/rankirl-slurm). `start` is
@@ -97,7 +98,7 @@ start_munge() {
 start() {
   mkdir -p "$DIR"
   install
-  if [ -f "$CONF" ] && alive "$DIR/slurmctld.pid" && alive "$DIR/slurmd.pid" && node_idle; then
+  if running; then
     log "already running ($CONF)"
     echo "export SLURM_CONF=$CONF"
     return
@@ -139,9 +140,14 @@ stop() {
   log "stopped"
 }
 
+running() {
+  [ -f "$CONF" ] && alive "$DIR/slurmctld.pid" && alive "$DIR/slurmd.pid" && node_idle
+}
+
 case "${1:-}" in
   start) start ;;
   stop) stop ;;
+  status) running ;;
   env) echo "export SLURM_CONF=$CONF" ;;
-  *) echo "usage: scripts/local_slurm.sh start|stop|env" >&2; exit 2 ;;
+  *) echo "usage: scripts/local_slurm.sh start|stop|status|env" >&2; exit 2 ;;
 esac
