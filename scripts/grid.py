@@ -102,6 +102,8 @@ class Args:
     """seed of the bootstrap: the same final scores give the same intervals"""
     dry_run: bool = False
     """say what would be done, do nothing"""
+    results_only: bool = False
+    """write the results from the runs that have finished, start nothing"""
 
 
 VARIANT_LABELS = {"ml": "ML", "rank": "Rank", "ml_rank": "ML + Rank"}
@@ -110,7 +112,6 @@ VARIANT_LABELS = {"ml": "ML", "rank": "Rank", "ml_rank": "ML + Rank"}
 VARIANT_FLAGS_SET = ("--env", "--dataset", "--seed", "--iterations", "--output-dir", "--resume", "--world-model-path",
                      "--data-dir", "--dataset-path", "--expert-dataset-path", "--exp-name", "--world-model-max-epochs")
 WORLD_MODEL_FLAGS_SET = ("--env", "--dataset", "--output-dir", "--save-path", "--data-dir", "--dataset-path")
-LIVE = ("queued", "running", "requeued")  # states of a job that has not ended
 
 
 def d4rl_file(data_dir: str, env: str, dataset: str) -> str:
@@ -828,6 +829,9 @@ if __name__ == "__main__":
     if args.dry_run:
         for spec in world_models + runs:
             print(f"{label(spec)}: {describe(spec)}")
+        sys.exit(0)
+    if args.results_only:
+        write_results(args, out)
         sys.exit(0)
     for folder in ("logs", "status"):
         os.makedirs(os.path.join(out, folder), exist_ok=True)

@@ -231,6 +231,13 @@ def test_local_grid_runs_world_model_first_then_the_runs_and_writes_the_results(
     assert again.stdout.count(", skipped") == 5
     assert all((out / "logs" / f"{k}.log").read_text().count("== grid.py") == 1 for k in KEYS)  # none ran again
     assert sorted(os.listdir(out)) == before and (out / "results.md").read_text() == md
+    # the results alone, from the runs there
+    for name in ("results.md", "results.json", "results_iqm.png"):
+        (out / name).unlink()
+    only = run_grid(out, data, "--results-only")
+    assert only.returncode == 0 and (out / "results.md").read_text() == md, only.stderr[-2000:]
+    assert (out / "results_iqm.png").exists() and "== grid.py" not in only.stdout
+    assert all((out / "logs" / f"{k}.log").read_text().count("== grid.py") == 1 for k in KEYS)
 
 
 def test_local_grid_stopped_halfway_resumes_to_the_same_results(unbroken, data, tmp_path):
@@ -341,16 +348,22 @@ def test_slurm_grid_requeues_preempted_jobs_and_a_rerun_follows_them_to_the_same
     env = {**ONE_THREAD, "SLURM_CONF": slurm}
     process = subprocess.Popen(grid_command(tmp_path, data, *flags), cwd=ROOT, stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, env=env)
-    # a time-out (USR2, as SLURM sends it --slurm-signal-delay-s before the limit) ...
-    wait_for_line(tmp_path / "logs" / f"{KEYS[0]}.log", "iter 1/3", process=process)
-    subprocess.run(["scancel", "--signal", "USR2", slurm_job(tmp_path, KEYS[0])], check=True, env=env)
-    release_requeued(slurm_job(tmp_path, KEYS[0]), env)
-    # ... and a preemption (SIGTERM to every process of the job, then USR2, as submitit's own tests do)
-    wait_for_line(tmp_path / "logs" / f"{KEYS[1]}.log", "iter 1/3", process=process)
-    subprocess.run(["scancel", "--signal", "TERM", slurm_job(tmp_path, KEYS[1])], check=True, env=env)
-    time.sleep(0.5)
-    subprocess.run(["scancel", "--signal", "USR2", slurm_job(tmp_path, KEYS[1])], check=True, env=env)
-    release_requeued(slurm_job(tmp_path, KEYS[1]), env)
+    # in the iteration after each seed-1 run's first: a time-out of ML's (USR2, as SLURM sends it
+    # --slurm-signal-delay-s before the limit), a preemption of Rank's (SIGTERM to every process of the job, then
+    # USR2, as submitit's own tests send them)
+    signals = {KEYS[0]: ["USR2"], KEYS[1]: ["TERM", "USR2"]}
+    start = time.time()
+    while signals and time.time() - start < 300:
+        for key in list(signals):
+            log = tmp_path / "logs" / f"{key}.log"
+            if log.exists() and "\niter 1/3" in log.read_text(errors="replace"):
+                for name in signals.pop(key):
+                    subprocess.run(["scancel", "--signal", name, slurm_job(tmp_path, key)], check=True, env=env)
+        assert process.poll() is None, process.communicate()
+        time.sleep(0.05)
+    assert not signals, f"no first iteration of {list(signals)} in {time.time() - start:.0f} s"
+    for key in KEYS[:2]:
+        release_requeued(slurm_job(tmp_path, key), env)
     # the watcher is stopped; the jobs go on
     process.send_signal(signal.SIGTERM)
     stdout, stderr = process.communicate(timeout=120)

@@ -50,6 +50,10 @@ def test_plot_results_draws_a_png(tmp_path):
     assert os.listdir(out.parent) == ["curves.png"]
     # the final value is the mean of the last three evaluations, here 40.8 and 41.6
     assert "hopper medium-replay rankirl_rank: final normalized_score 40.8 (seed 1), 41.6 (seed 2); mean 41.2 +- 0.4" in result.stdout
+    # and the IQM with its stratified bootstrap interval (scripts/grid.py's statistics): two seeds, so the IQM is their
+    # mean, and the resamples' 2.5th and 97.5th percentiles are the two seeds' own values
+    assert ("rankirl_rank: final normalized_score 40.8 (seed 1), 41.6 (seed 2); mean 41.2 +- 0.4; "
+            "IQM 41.2 [40.8, 41.6] (95% stratified bootstrap CI)") in result.stdout
     # the coverage panel pools each dataset's runs: four per dataset here, finals 40.8 and 41.6 twice
     assert "hopper medium-expert model, all variants: final normalized_score mean 41.2 +- 0.4 over 4 runs" in result.stdout
     bad = subprocess.run([sys.executable, "scripts/plot_results.py", str(tmp_path), "--out", str(out)], cwd=ROOT,
@@ -184,7 +188,7 @@ def test_benchmark_speed_writes_its_figures(tmp_path):
 
 
 SCRIPTS_WITH_ARGS = ["rankirl_ml.py", "rankirl_rank.py", "rankirl_ml_rank.py", "world_model.py", "scripts/make_dataset.py",
-                     "scripts/benchmark_speed.py", "scripts/plot_results.py"]
+                     "scripts/benchmark_speed.py", "scripts/plot_results.py", "scripts/grid.py"]
 
 
 def _args_class(tree):
