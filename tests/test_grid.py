@@ -249,7 +249,9 @@ def test_local_grid_stopped_halfway_resumes_to_the_same_results(unbroken, data, 
     wait_for_line(tmp_path / "logs" / f"{KEYS[0]}.log", "iter 1/3", process=process)
     process.send_signal(signal.SIGTERM)
     stdout, stderr = process.communicate(timeout=300)
-    assert process.returncode == 1 and "stopped: 4 jobs" in stdout, (stdout[-3000:], stderr[-3000:])
+    stopped = [line for line in stdout.splitlines() if line.startswith("stopped: ")]
+    assert process.returncode == 1 and len(stopped) == 1, (stdout[-3000:], stderr[-3000:])
+    assert "hopper-medium-replay ML seed 1" in stopped[0] and stopped[0].endswith("rerun the same command to resume")
     log = (tmp_path / "logs" / f"{KEYS[0]}.log").read_text()
     assert "stopped by SIGTERM after iteration" in log and "final normalized score" not in log
     assert not (tmp_path / "results.md").exists()
