@@ -69,13 +69,13 @@ class Args:
     world_model_flags: str = ""
     """more flags for world_model.py, as one string (e.g. "--max-epochs 100 --no-cuda")"""
     score: Literal["auto", "d4rl", "data"] = "auto"
-    """scores against D4RL's reference returns, or the data file's random_return / expert_return (make_dataset.py's); auto: the data's where the file has them"""
+    """d4rl: D4RL's reference returns; data: the data file's random_return, expert_return; auto: data if it has them"""
     executor: Literal["local", "slurm"] = "local"
     """local: runs on this machine, --max-parallel at once; slurm: one SLURM job per run, through submitit"""
     max_parallel: int = 1
     """local: jobs at once (world models and runs)"""
     threads_per_run: Optional[int] = None
-    """OMP_NUM_THREADS of each job (default: inherited locally, --slurm-cpus-per-job on SLURM)"""
+    """OMP_NUM_THREADS of each job (default: $OMP_NUM_THREADS, else CPUs / --max-parallel; SLURM: its CPUs)"""
     slurm_partition: Optional[str] = None
     """SLURM partition (default: the cluster's)"""
     slurm_gpus_per_job: int = 0
@@ -327,6 +327,11 @@ class GridJob(submitit.helpers.Checkpointable):
             self.stop_sent = True
             self.child.send_signal(signal.SIGTERM)
 
+    def kill(self) -> None:
+        """A second SIGTERM, on which a variant dies at once, without its checkpoint."""
+        if self.child is not None and self.child.poll() is None:
+            self.child.send_signal(signal.SIGTERM)
+
     def note_sigterm(self, signum, frame) -> None:
         # SLURM's SIGTERM (scancel, preemption, the time limit) reaches every process of the job, the run too, which
         # checkpoints on it: passing it on would be a second signal, that kills at once
@@ -377,6 +382,8 @@ def make_specs(args: Args, out: str, variant_flags: List[str]):
     check_flags(world_model_flags, WORLD_MODEL_FLAGS_SET, "--world-model-flags")
     check_flags(variant_flags, VARIANT_FLAGS_SET, "flags after --")
     threads = args.threads_per_run or (args.slurm_cpus_per_job if args.executor == "slurm" else None)
+    if threads is None and "OMP_NUM_THREADS" not in os.environ:  # runs at once would share the cores, not fight
+        threads = max(1, (os.cpu_count() or 1) // args.max_parallel)
     stop_timeout = max(args.slurm_signal_delay_s - 30, 30)  # what is left of the delay when the job has to end
     data_flags = ["--data-dir", os.path.abspath(args.data_dir)]
     world_models, runs = [], []
@@ -491,8 +498,14 @@ def run_local(args: Args, world_models: List[JobSpec], runs: List[JobSpec]) -> d
 
     def on_signal(signum, frame):
         stopping.append(signum)
-        print(f"{signal.Signals(signum).name}: stopping {len(running)} running jobs (runs checkpoint first); "
-              "rerun the same command to resume", flush=True)
+        if len(stopping) > 1:  # as the variants do: a second signal kills at once
+            print(f"{signal.Signals(signum).name} again: killing {len(running)} running jobs, without checkpoints",
+                  flush=True)
+            for job, _ in running.values():
+                job.kill()
+            return
+        print(f"{signal.Signals(signum).name}: stopping {len(running)} running jobs (runs checkpoint first; a second "
+              "signal kills them at once); rerun the same command to resume", flush=True)
         for job, _ in running.values():
             job.stop()
 

@@ -36,7 +36,8 @@ install() {
   fi
   log "installing slurm-wlm and munge (apt-get)"
   # policy-rc.d may refuse the packages' service starts (containers): harmless, this script starts them itself
-  { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends slurm-wlm munge; } \
+  { apt-get update -q \
+      && DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends slurm-wlm munge; } \
     > "$DIR/apt.log" 2>&1 || { log "error: apt-get install slurm-wlm munge failed; see $DIR/apt.log"; exit 1; }
 }
 
@@ -84,7 +85,10 @@ start_munge() {
   if munge -n < /dev/null 2> /dev/null | unmunge > /dev/null 2>&1; then return; fi
   mkdir -p /run/munge /var/log/munge /var/lib/munge
   chown munge:munge /run/munge /var/log/munge /var/lib/munge 2> /dev/null || true
-  [ -f /etc/munge/munge.key ] || { mungekey --create 2> /dev/null || create-munge-key -f; chown munge:munge /etc/munge/munge.key; }
+  if [ ! -f /etc/munge/munge.key ]; then
+    mungekey --create 2> /dev/null || create-munge-key -f
+    chown munge:munge /etc/munge/munge.key
+  fi
   if id munge > /dev/null 2>&1; then runuser -u munge -- munged; else munged --force; fi
   touch "$DIR/started_munged"  # so that stop ends only a munged this script started
   for _ in $(seq 50); do
@@ -134,7 +138,7 @@ stop() {
     fi
   done
   if [ -f "$DIR/started_munged" ]; then
-    munged --stop 2> /dev/null || { [ -f /run/munge/munged.pid ] && kill "$(cat /run/munge/munged.pid)" 2> /dev/null; } || true
+    munged --stop 2> /dev/null || kill "$(cat /run/munge/munged.pid 2> /dev/null)" 2> /dev/null || true
     rm -f "$DIR/started_munged"
   fi
   log "stopped"

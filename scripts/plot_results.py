@@ -66,7 +66,8 @@ def final_value(values: np.ndarray) -> float:
     return float(np.mean(values[-3:]))
 
 
-def iqm_interval(scores: np.ndarray, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED, confidence: float = CONFIDENCE):
+def iqm_interval(scores: np.ndarray, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED,
+                 confidence: float = CONFIDENCE):
     """(IQM, lower, upper) of final scores [runs, tasks]: the 25% trimmed mean over all of them, and its percentile
     confidence interval by rliable's stratified bootstrap (runs resampled within each task)."""
     from rliable import library, metrics  # arch, scipy, pandas: seconds to import, needed only here
@@ -77,8 +78,9 @@ def iqm_interval(scores: np.ndarray, reps: int = BOOTSTRAP_REPS, seed: int = BOO
     state = np.random.get_state()
     np.random.seed(seed)
     try:
-        point, interval = library.get_interval_estimates({"runs": scores}, lambda x: np.array([metrics.aggregate_iqm(x)]),
-                                                         reps=reps, confidence_interval_size=confidence)
+        iqm = lambda x: np.array([metrics.aggregate_iqm(x)])  # noqa: E731
+        point, interval = library.get_interval_estimates({"runs": scores}, iqm, reps=reps,
+                                                         confidence_interval_size=confidence)
     finally:
         np.random.set_state(state)
     return float(point["runs"][0]), float(interval["runs"][0, 0]), float(interval["runs"][1, 0])
