@@ -63,9 +63,11 @@ def test_plot_results_draws_a_png(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
     assert os.listdir(out.parent) == ["curves.png"]
     # the final value is the mean of the last three evaluations, here 40.8 and 41.6
-    # and the second half's swing the mean step of the last three, 10.2 and 10.4
+    # and the IQM with its stratified bootstrap interval (scripts/grid.py's statistics): two seeds, so the IQM is their
+    # mean, and the resamples' 2.5th and 97.5th percentiles are the two seeds' own values; the second half's swing is
+    # the mean step of the last three evaluations, 10.2 and 10.4
     assert ("hopper medium-replay rankirl_rank: final normalized_score 40.8 (seed 1), 41.6 (seed 2); mean 41.2 +- 0.4; "
-            "second half: swing 10.3, dips 0, 0") in result.stdout
+            "IQM 41.2 [40.8, 41.6] (95% stratified bootstrap CI); second half: swing 10.3, dips 0, 0") in result.stdout
     # the coverage panel pools each dataset's runs: four per dataset here, finals 40.8 and 41.6 twice
     assert ("hopper medium-expert model, all variants: final normalized_score mean 41.2 +- 0.4 over 4 runs"
             in result.stdout)
@@ -376,7 +378,7 @@ def test_benchmark_uses_no_onednn_code_of_the_variants():
 
 SCRIPTS_WITH_ARGS = ["rankirl_ml.py", "rankirl_rank.py", "rankirl_ml_rank.py", "world_model.py",
                      "scripts/make_dataset.py",
-                     "scripts/benchmark_speed.py", "scripts/plot_results.py", "scripts/gpu_check.py"]
+                     "scripts/benchmark_speed.py", "scripts/plot_results.py", "scripts/gpu_check.py", "scripts/grid.py"]
 
 
 def _args_class(tree):
