@@ -73,7 +73,7 @@ class Args:
     json: Optional[str] = None
     """write the figures to this JSON file"""
     all: bool = False
-    """the full sweep too: every rollout path, oneDNN's GEMMs (on this script's own route), world-model training, SiLU floors, one-thread runs, best of --repeats; about 10x the default run's time (about 10 min where the default takes 1)"""
+    """also every rollout path, oneDNN (own route), world-model training, SiLU floors, one thread; about 10x as long"""
     rollout_batch_size: int = 50_000
     """start states per iteration (the reference setting)"""
     rollout_length: Optional[int] = None
@@ -85,12 +85,12 @@ class Args:
     eval_episodes: int = 10
     """evaluation episodes in the iteration"""
     bf16_rollouts: bool = False
-    """run the iteration's rollouts, the only ones the default run times, with the variants' --bf16-rollouts (--all times both)"""
+    """time the iteration's rollouts with the variants' --bf16-rollouts (--all times both paths)"""
     cuda_graph_updates: int = 50
     """on CUDA: SAC updates per captured graph, for `sac_graph_*` and the iteration (0: the iteration runs eagerly)"""
     # on a shared machine the hypervisor's steal comes and goes, so the best of several interleaved timings is kept
     repeats: Optional[int] = None
-    """timings of SAC, rollouts and world-model training repeated this often, the paths interleaved, the best kept (default 1; with --all 2)"""
+    """repeats of each timing, paths interleaved, the best kept (default 1; with --all 2)"""
     seed: int = 1
     """seed of torch and numpy"""
 

@@ -408,7 +408,8 @@ if __name__ == "__main__":
             log_alpha.copy_(state["log_alpha"])
         for k, v in state["buffer"].items():
             buffer.data[k][: len(v)] = v
-        buffer.size, snapshots, obs, first_step = len(state["buffer"]["rewards"]), state["snapshots"], state["obs"], state["step"] + 1
+        buffer.size, snapshots, obs = len(state["buffer"]["rewards"]), state["snapshots"], state["obs"]
+        first_step = state["step"] + 1
         restore_env_state(env, state["env"])
         random.setstate(state["rng"]["random"])
         np.random.set_state(state["rng"]["numpy"])

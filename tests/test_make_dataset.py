@@ -291,6 +291,7 @@ def test_a_stopped_collection_resumes_and_writes_what_an_unbroken_one_does(tmp_p
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert f"resumed {checkpoint} at step 400" in resumed.stdout and not checkpoint.exists()
     for name in DATASETS:
-        with h5py.File(unbroken / md.d4rl_filename("Hopper-v4", name)) as a, h5py.File(stopped / md.d4rl_filename("Hopper-v4", name)) as b:
+        file_name = md.d4rl_filename("Hopper-v4", name)
+        with h5py.File(unbroken / file_name) as a, h5py.File(stopped / file_name) as b:
             assert set(a) == set(b) and all(np.array_equal(a[k][()], b[k][()]) for k in a), name
             assert all(np.array_equal(a.attrs[k], b.attrs[k]) for k in a.attrs), name

@@ -199,7 +199,8 @@ def test_learning_check_fails_loudly_when_a_variant_fails(tmp_path):
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error of a machine without CUDA")
 def test_benchmark_speed_on_cuda_without_a_gpu_says_so():
-    result = subprocess.run([sys.executable, "scripts/benchmark_speed.py", "--device", "cuda"], cwd=ROOT, capture_output=True,
+    result = subprocess.run([sys.executable, "scripts/benchmark_speed.py", "--device", "cuda"], cwd=ROOT,
+                            capture_output=True,
                             text=True, timeout=300, env=ONE_THREAD)
     assert result.returncode != 0 and "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines()[-1] == "error: --device cuda: no CUDA device here"
