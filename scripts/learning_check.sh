@@ -82,7 +82,7 @@ import csv, glob, json, os, sys
 import h5py
 import numpy as np
 sys.path.insert(0, "scripts")
-from plot_results import stability
+from plot_results import final_value, stability
 out, env, data_dir = sys.argv[1:4]
 times = {}
 for stage in ("collect", "world_model"):
@@ -104,7 +104,7 @@ summary = dict(env=env, minutes=minutes, stage_minutes=stage_minutes, random_ret
                medium_replay_return=medium_replay_return, variants={})
 for variant, (run_dir, rows) in runs.items():
     returns = [float(r["eval_return"]) for r in rows]
-    final = float(np.mean(returns[-3:]))  # single evaluations swing: the mean of the last three
+    final = final_value(returns)  # single evaluations swing: the mean of the last three
     # and the mean of the evaluations after the run's midpoint, which one swing at the end moves less
     second_half = float(np.mean([ret for r, ret in zip(rows, returns) if int(r["iteration"]) > int(rows[-1]["iteration"]) / 2]))
     score = lambda ret: 100 * (ret - random_return) / (expert_return - random_return)  # noqa: E731
