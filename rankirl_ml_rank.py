@@ -1,9 +1,9 @@
 """rankirl, variant "ML + Rank": offline ML-IRL with the ranking loss as a regularizer.
 
 "Ranking Games Meet Generative World Models for Offline Inverse Reinforcement Learning" (Phan & Nguyen): Offline
-ML-IRL's reward loss (arXiv 2302.07457), expert minus agent reward (eq. 3), plus rank-game's ranking loss (arXiv
-2202.03481, eq. 5-6) in the bi-level game: SAC (arXiv 1801.01290) soft-optimal for r(s, a) - lambda * U(s, a) on
-MOPO's penalized model rollouts (arXiv 2005.13239).
+ML-IRL's reward loss (arXiv 2302.07457, eq. 3) plus rank-game's ranking loss (arXiv 2202.03481, eq. 5-6) in the
+bi-level game: SAC (arXiv 1801.01290) soft-optimal for r(s, a) - lambda * U(s, a) on MOPO's penalized model
+rollouts (arXiv 2005.13239).
 
     python rankirl_ml_rank.py --env hopper
 
@@ -48,7 +48,7 @@ class Args:
     data_dir: str = os.environ.get("D4RL_DATASET_DIR", os.path.expanduser("~/.d4rl/datasets"))
     """where D4RL files live; missing ones are downloaded"""
     dataset_path: Optional[str] = None
-    """this D4RL-format hdf5 or Minari main_data.hdf5 instead"""
+    """this D4RL-format hdf5 instead (scripts/to_d4rl.py converts Minari files)"""
     expert_dataset_path: Optional[str] = None
     """expert demonstrations (None: D4RL's <env>-expert-v2)"""
     num_expert_trajs: int = 10
@@ -189,7 +189,7 @@ def resolve(args: Args) -> Args:
     return args
 
 
-# ---- data: D4RL files (or Minari's), checked against the env ----
+# ---- data: D4RL files, checked against the env ----
 D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file_name}"
 ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
 D4RL_REF_SCORES = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0),
@@ -230,35 +230,14 @@ def load_dataset(path: str, env_id: str) -> dict:
     if not os.path.isfile(path):
         raise SystemExit(f"error: {path}: no such file; pass --dataset-path or --data-dir")
     if not h5py.is_hdf5(path):
-        raise SystemExit(f"error: {path}: not an hdf5 file; expected a D4RL or Minari dataset")
+        raise SystemExit(f"error: {path}: not an hdf5 file; expected a D4RL dataset")
     with h5py.File(path, "r") as f:
-        if "observations" in f:  # D4RL: one flat table
-            missing = [k for k in ("observations", "actions", "terminals", "timeouts") if k not in f]
-            if missing:
-                raise SystemExit(f"error: {path}: D4RL file without {', '.join(missing)}")
-            obs, actions = f["observations"][:], f["actions"][:]
-            terminals, timeouts = f["terminals"][:].astype(bool), f["timeouts"][:].astype(bool)
-            if "next_observations" in f:
-                next_obs = f["next_observations"][:]
-            else:  # the next row is s' only inside an episode
-                episode_end = np.append((terminals | timeouts)[:-1], True)
-                keep = ~episode_end
-                obs, actions, next_obs = obs[keep], actions[keep], np.concatenate([obs[1:], obs[-1:]])[keep]
-                terminals, timeouts = np.zeros(len(obs), bool), np.append(episode_end[1:], True)[keep]
-        elif any(k.startswith("episode_") for k in f):  # Minari: one group per episode, T + 1 observations
-            episodes = [f[k] for k in sorted(f, key=lambda k: int(k.split("_")[-1])) if k.startswith("episode_")]
-            missing = [k for k in ("observations", "actions", "terminations", "truncations") if k not in episodes[0]]
-            if missing:
-                raise SystemExit(f"error: {path}: Minari episode without {', '.join(missing)}")
-            obs = np.concatenate([e["observations"][:-1] for e in episodes])
-            next_obs = np.concatenate([e["observations"][1:] for e in episodes])
-            actions = np.concatenate([e["actions"][:] for e in episodes])
-            terminals = np.concatenate([e["terminations"][:] for e in episodes]).astype(bool)
-            timeouts = np.concatenate([e["truncations"][:] for e in episodes]).astype(bool)
-            ends = np.cumsum([len(e["actions"]) for e in episodes]) - 1
-            timeouts[ends] |= ~terminals[ends]  # an episode that ended without terminating was cut short
-        else:
-            raise SystemExit(f"error: {path}: neither D4RL (observations, ...) nor Minari (episode_*) layout")
+        missing = [k for k in ("observations", "actions", "next_observations", "terminals", "timeouts") if k not in f]
+        if missing:
+            raise SystemExit(f"error: {path}: no {', '.join(missing)}; convert a Minari file or an older D4RL layout "
+                             "with scripts/to_d4rl.py")
+        obs, actions, next_obs = f["observations"][:], f["actions"][:], f["next_observations"][:]
+        terminals, timeouts = f["terminals"][:].astype(bool), f["timeouts"][:].astype(bool)
     env = gym.make(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     if obs.ndim != 2 or obs.shape[1] != obs_dim or next_obs.shape != obs.shape:
@@ -535,8 +514,8 @@ def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_
 
 
 def capture_cuda_graph(fn):
-    """A CUDA graph of fn, replayed without launch costs: fn runs once on a side stream (nothing may initialize in
-    a capture), then is captured there. -> (graph, fn's dict of tensors, rewritten by each replay)"""
+    """fn as a CUDA graph (no launch costs), captured after a warm-up run on a side stream. -> (graph, fn's dict of
+    tensors, rewritten by each replay)"""
     side_stream = torch.cuda.Stream()
     side_stream.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(side_stream), warnings.catch_warnings():
@@ -565,7 +544,7 @@ class RewardNet(nn.Module):
 
 
 # ---- reward loss: maximum likelihood (eq. 3) plus ranking (eq. 5, 6) as a regularizer ----
-# a minimum from the ranking term, off its targets by levels / (2 rank_coef) (agent -3, expert 10): PAL fits it
+# the ranking term's minimum, off its targets by levels / (2 rank_coef): agent -3, expert 13 (clamped to 10)
 PAL_REWARD_STEPS = 50
 
 

@@ -1,16 +1,11 @@
-"""Train the world model of rankirl: an ensemble of Gaussian dynamics models on offline (s, a, s').
+"""Train the world model of rankirl (Alg. 1 line 2): an ensemble of Gaussian dynamics models on offline (s, a, s').
 
-Line 2 of Algorithm 1 in "Ranking Games Meet Generative World Models for Offline Inverse Reinforcement
-Learning" (Phan & Nguyen), following the world model of Offline ML-IRL (Zeng et al., NeurIPS 2023,
-arXiv 2302.07457), itself MOPO's (Yu et al., NeurIPS 2020, arXiv 2005.13239) and MBPO's (Janner et al. 2019).
-
-Each member i is a Gaussian N(mu_i(s, a), diag sigma_i^2(s, a)) over the state change s' - s, fit by
-likelihood on the dataset D = {(s, a, s')}. The dataset's rewards are never read: this is inverse RL.
+Offline ML-IRL's world model (arXiv 2302.07457), itself MOPO's (arXiv 2005.13239) and MBPO's: member i is
+N(mu_i(s, a), diag sigma_i^2(s, a)) over s' - s, fit by likelihood on D. The dataset's rewards are never read.
 
     python world_model.py --env hopper --dataset medium-replay
 
-The variant scripts (rankirl_*.py) carry a copy of the data loading and of `GaussianEnsemble` and load the
-checkpoint this script writes; they run it as a subprocess when no checkpoint exists yet.
+The variants (rankirl_*.py) copy its data loading and `GaussianEnsemble`, and run it when they find no checkpoint.
 """
 
 import os
@@ -42,7 +37,7 @@ class Args:
     data_dir: str = os.environ.get("D4RL_DATASET_DIR", os.path.expanduser("~/.d4rl/datasets"))
     """where D4RL files live; missing ones are downloaded"""
     dataset_path: Optional[str] = None
-    """this D4RL-format hdf5 or Minari main_data.hdf5 instead"""
+    """this D4RL-format hdf5 instead (scripts/to_d4rl.py converts Minari files)"""
     # world model
     num_members: Annotated[Optional[int], PER_TASK] = None
     """ensemble size E"""
@@ -108,7 +103,7 @@ def resolve(args: Args) -> Args:
     return args
 
 
-# ---- data: D4RL files (or Minari's layout), checked against the env; rewards never read ----
+# ---- data: D4RL files, checked against the env; rewards never read ----
 D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file_name}"
 ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
 
@@ -147,35 +142,14 @@ def load_dataset(path: str, env_id: str) -> dict:
     if not os.path.isfile(path):
         raise SystemExit(f"error: {path}: no such file; pass --dataset-path or --data-dir")
     if not h5py.is_hdf5(path):
-        raise SystemExit(f"error: {path}: not an hdf5 file; expected a D4RL or Minari dataset")
+        raise SystemExit(f"error: {path}: not an hdf5 file; expected a D4RL dataset")
     with h5py.File(path, "r") as f:
-        if "observations" in f:  # D4RL: one flat table
-            missing = [k for k in ("observations", "actions", "terminals", "timeouts") if k not in f]
-            if missing:
-                raise SystemExit(f"error: {path}: D4RL file without {', '.join(missing)}")
-            obs, actions = f["observations"][:], f["actions"][:]
-            terminals, timeouts = f["terminals"][:].astype(bool), f["timeouts"][:].astype(bool)
-            if "next_observations" in f:
-                next_obs = f["next_observations"][:]
-            else:  # the next row is s' only inside an episode
-                episode_end = np.append((terminals | timeouts)[:-1], True)
-                keep = ~episode_end
-                obs, actions, next_obs = obs[keep], actions[keep], np.concatenate([obs[1:], obs[-1:]])[keep]
-                terminals, timeouts = np.zeros(len(obs), bool), np.append(episode_end[1:], True)[keep]
-        elif any(k.startswith("episode_") for k in f):  # Minari: one group per episode, T + 1 observations
-            episodes = [f[k] for k in sorted(f, key=lambda k: int(k.split("_")[-1])) if k.startswith("episode_")]
-            missing = [k for k in ("observations", "actions", "terminations", "truncations") if k not in episodes[0]]
-            if missing:
-                raise SystemExit(f"error: {path}: Minari episode without {', '.join(missing)}")
-            obs = np.concatenate([e["observations"][:-1] for e in episodes])
-            next_obs = np.concatenate([e["observations"][1:] for e in episodes])
-            actions = np.concatenate([e["actions"][:] for e in episodes])
-            terminals = np.concatenate([e["terminations"][:] for e in episodes]).astype(bool)
-            timeouts = np.concatenate([e["truncations"][:] for e in episodes]).astype(bool)
-            ends = np.cumsum([len(e["actions"]) for e in episodes]) - 1
-            timeouts[ends] |= ~terminals[ends]  # an episode that ended without terminating was cut short
-        else:
-            raise SystemExit(f"error: {path}: neither D4RL (observations, ...) nor Minari (episode_*) layout")
+        missing = [k for k in ("observations", "actions", "next_observations", "terminals", "timeouts") if k not in f]
+        if missing:
+            raise SystemExit(f"error: {path}: no {', '.join(missing)}; convert a Minari file or an older D4RL layout "
+                             "with scripts/to_d4rl.py")
+        obs, actions, next_obs = f["observations"][:], f["actions"][:], f["next_observations"][:]
+        terminals, timeouts = f["terminals"][:].astype(bool), f["timeouts"][:].astype(bool)
     env = gym.make(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     if obs.ndim != 2 or obs.shape[1] != obs_dim or next_obs.shape != obs.shape:
@@ -220,7 +194,7 @@ class GaussianEnsemble(nn.Module):
         self.input_clip = input_clip
         dims = [obs_dim + act_dim] + [hidden_dim] * num_layers + [2 * obs_dim]
         self.layers = nn.ModuleList(EnsembleLinear(num_members, i, o) for i, o in zip(dims[:-1], dims[1:]))
-        # learned bounds on the log-variance, so that it extrapolates no further than the data allowed
+        # learned log-variance bounds: no wider than the data allowed
         self.max_logvar = nn.Parameter(torch.full((obs_dim,), 0.5))
         self.min_logvar = nn.Parameter(torch.full((obs_dim,), -10.0))
         self.register_buffer("input_mean", torch.zeros(obs_dim + act_dim))
@@ -337,8 +311,7 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device,
         for p, best in zip(member_params, best_weights):
             p.copy_(best)
     model.elites.copy_(torch.argsort(best_mse)[: len(model.elites)])
-    # raw MSEs cannot be compared across envs (walker2d's velocity deltas vary 25-40x more than hopper's): also report
-    # the MSE as a share of the holdout targets' variance, what the mean-only predictor would score
+    # raw MSEs differ across envs: also as a share of the targets' variance (the mean-only predictor's MSE)
     target_variance = delta[holdout].var(0, unbiased=False).mean().item()
     return dict(holdout_mse=best_mse.tolist(), epochs=epoch, train_nll=history, holdout_size=num_holdout,
                 holdout_target_variance=target_variance)
@@ -353,8 +326,7 @@ def save_world_model(path: str, model: GaussianEnsemble, **info) -> None:
 
 
 def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device) -> GaussianEnsemble:
-    """The saved ensemble as trained, all members (the variants load theirs with their own copy, which also checks
-    the dataset and keeps only the elites by default)."""
+    """The saved ensemble as trained, all members (the variants have their own copy)."""
     if not os.path.isfile(path):
         raise SystemExit(f"error: {path}: no world model there; train one with world_model.py")
     try:

@@ -655,7 +655,7 @@ def collect_results(args: Args, out: str) -> dict:
         for dataset in args.datasets:
             source = score_source(args, env, dataset)
             for variant in args.variants:
-                seeds, finals, run_dirs = [], [], []
+                seeds, finals, run_dirs, swings, dips = [], [], [], [], []
                 for seed in args.seeds:
                     key = run_key(env, dataset, variant, seed)
                     state, run_dir = find_run(out, key, args.iterations)
@@ -668,14 +668,18 @@ def collect_results(args: Args, out: str) -> dict:
                     its, scores = run_scores(run_dir, source, args.iterations)
                     seeds.append(seed)
                     finals.append(plot_results.final_value(scores))
+                    swing, dip_count = plot_results.stability(its, scores)
+                    swings.append(swing)
+                    dips.append(dip_count)
                     run_dirs.append(os.path.relpath(run_dir, out))
                     curves.append((env, dataset, VARIANT_LABELS[variant], its, scores, seed))
                 cell = dict(env=env, dataset=dataset, variant=variant, score=source[0], seeds=seeds,
-                            final_scores=finals, run_dirs=run_dirs)
+                            final_scores=finals, run_dirs=run_dirs, swings=swings, dips=dips)
                 if finals:
                     iqm, lower, upper = plot_results.iqm_interval(np.array(finals), args.bootstrap_reps,
                                                                   args.bootstrap_seed)
-                    cell.update(mean=float(np.mean(finals)), std=float(np.std(finals)), iqm=iqm, iqm_ci=[lower, upper])
+                    cell.update(mean=float(np.mean(finals)), std=float(np.std(finals)), iqm=iqm, iqm_ci=[lower, upper],
+                                swing=float(np.nanmean(swings)) if np.isfinite(swings).any() else None)
                 cells.append(cell)
     aggregates = []
     tasks = [(env, dataset) for env in args.envs for dataset in args.datasets]
@@ -722,11 +726,15 @@ def results_markdown(results: dict, args: Args) -> str:
                            f"({len(c['seeds'])} seeds)" if c["final_scores"] else "no finished run")
             lines.append(f"| {env}, {dataset} | " + " | ".join(row) + " |")
     lines += ["", "## Per (env, dataset, variant)", "",
-              "| env | dataset | variant | seeds | final scores | mean +- std | IQM [95% CI] |",
-              "|---|---|---|---|---|---|---|"]
+              "Stability over each run's second half (scripts/plot_results.py's `stability`): `swing`, the mean "
+              "absolute change between consecutive evaluations, averaged over seeds; `dips`, evaluations more than "
+              f"{plot_results.DIP_POINTS} points below their half's median, per seed.", "",
+              "| env | dataset | variant | seeds | final scores | mean +- std | IQM [95% CI] | swing | dips |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for c in cells:
-        stats = (f"{c['mean']:.1f} +- {c['std']:.1f} | {fmt_ci(c['iqm'], *c['iqm_ci'])}" if c["final_scores"]
-                 else "- | -")
+        swing = "-" if c.get("swing") is None else f"{c['swing']:.1f}"
+        stats = (f"{c['mean']:.1f} +- {c['std']:.1f} | {fmt_ci(c['iqm'], *c['iqm_ci'])} | {swing} | "
+                 + ", ".join(map(str, c["dips"])) if c["final_scores"] else "- | - | - | -")
         seeds, finals = ", ".join(map(str, c["seeds"])), ", ".join(f"{v:.1f}" for v in c["final_scores"])
         lines.append(f"| {c['env']} | {c['dataset']} | {VARIANT_LABELS[c['variant']]} | {seeds or '-'} | "
                      f"{finals or '-'} | {stats} |")

@@ -414,7 +414,7 @@ if __name__ == "__main__":
         random.setstate(state["rng"]["random"])
         np.random.set_state(state["rng"]["numpy"])
         torch.set_rng_state(state["rng"]["torch"])
-        start_time = last_time = time.time() - state["wall_time_s"]
+        start_time, last_time = time.time() - state["wall_time_s"], time.time()  # the interval's SPS: from now
         print(f"resumed {checkpoint_path} at step {state['step']}", flush=True)
     for step in range(first_step, args.total_steps + 1):
         if step <= args.learning_starts:

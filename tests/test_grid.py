@@ -194,6 +194,21 @@ def test_scores_against_the_datas_own_random_and_expert_returns(grid, data, tmp_
     assert its.tolist() == [5] and scores.tolist() == [3.0]
 
 
+def test_results_carry_each_cells_swing_and_dips(grid, tmp_path):
+    curves = {1: [50, 60, 40, 80, 50, 60, 20, 60], 2: [10, 20, 30, 40, 50, 50, 50, 50]}  # 8 evaluations each
+    for seed, scores in curves.items():
+        run_dir = fake_run(tmp_path, f"hopper-medium-replay__rankirl_ml__{seed}", seed, None, False)
+        with open(os.path.join(run_dir, "progress.csv"), "w") as f:
+            f.write("iteration,normalized_score\n" + "".join(f"{i + 1},{v}\n" for i, v in enumerate(scores)))
+    args = grid.Args(envs=["hopper"], datasets=["medium-replay"], variants=["ml"], seeds=[1, 2], iterations=8,
+                     score="d4rl", output_dir=str(tmp_path))
+    (cell,) = grid.collect_results(args, str(tmp_path))["cells"]
+    # the second half is iterations 5-8: seed 1 swings (10 + 40 + 40) / 3 and dips once (20 < median 55 - 30)
+    assert cell["swing"] == pytest.approx(((10 + 40 + 40) / 3 + 0) / 2) and cell["dips"] == [1, 0]
+    table = grid.results_markdown(grid.collect_results(args, str(tmp_path)), args)
+    assert "| hopper | medium-replay | ML | 1, 2 | 46.7, 50.0 | 48.3 +- 1.7 |" in table and "| 15.0 | 1, 0 |" in table
+
+
 # ---- end to end on this machine ----
 def test_local_grid_runs_world_model_first_then_the_runs_and_writes_the_results(unbroken, data, grid):
     out, result = unbroken

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ONE_THREAD, ROOT, collect_episodes, load_script, write_d4rl, write_minari
+from conftest import ONE_THREAD, ROOT, collect_episodes, load_script, write_d4rl
 
 wm = load_script("world_model")
 
@@ -43,28 +43,6 @@ def test_load_d4rl_layout(hopper_file, hopper_episodes):
     np.testing.assert_allclose(data["next_observations"][0], hopper_episodes[0][0][2], rtol=1e-6)
     # every episode ends in exactly one terminal or timeout
     assert (data["terminals"] | data["timeouts"]).sum() == len(hopper_episodes)
-
-
-def test_next_row_is_next_observation_only_inside_an_episode(tmp_path, hopper_episodes):
-    path = write_d4rl(tmp_path / "no_next.hdf5", hopper_episodes, with_next_observations=False)
-    data = wm.load_dataset(str(path), "Hopper-v4")
-    full = wm.load_dataset(str(write_d4rl(tmp_path / "next.hdf5", hopper_episodes)), "Hopper-v4")
-    # the last step of each episode has no known s' and is dropped; the rest match the true next states
-    assert len(data["observations"]) == len(full["observations"]) - len(hopper_episodes)
-    keep = ~(full["terminals"] | full["timeouts"])
-    np.testing.assert_array_equal(data["next_observations"], full["next_observations"][keep])
-    np.testing.assert_array_equal(data["observations"], full["observations"][keep])
-    # episode boundaries survive, now on the step before the dropped one
-    ends = np.flatnonzero(data["timeouts"])
-    assert len(ends) == sum(len(e) > 1 for e in hopper_episodes)
-    assert not np.allclose(data["next_observations"][ends[0]], data["observations"][ends[0] + 1])
-
-
-def test_minari_layout_matches_d4rl(tmp_path, hopper_episodes):
-    d4rl = wm.load_dataset(str(write_d4rl(tmp_path / "d.hdf5", hopper_episodes)), "Hopper-v4")
-    minari = wm.load_dataset(str(write_minari(tmp_path / "main_data.hdf5", hopper_episodes)), "Hopper-v4")
-    for key in ("observations", "actions", "next_observations", "terminals", "timeouts"):
-        np.testing.assert_array_equal(minari[key], d4rl[key], err_msg=key)
 
 
 def _one_line_error(excinfo, *needles):
@@ -116,17 +94,11 @@ def test_malformed_tables_give_one_line_errors(tmp_path):
         with pytest.raises(SystemExit) as e:
             wm.load_dataset(_d4rl_table(tmp_path / f"bad{i}.hdf5", **columns), "Hopper-v4")
         _one_line_error(e, f"bad{i}.hdf5", *needles)
-    with h5py.File(tmp_path / "neither.hdf5", "w") as f:
-        f["something"] = np.zeros(3)
-    with pytest.raises(SystemExit) as e:
-        wm.load_dataset(str(tmp_path / "neither.hdf5"), "Hopper-v4")
-    _one_line_error(e, "neither.hdf5", "neither D4RL", "Minari")
-    with h5py.File(tmp_path / "minari.hdf5", "w") as f:
+    with h5py.File(tmp_path / "minari.hdf5", "w") as f:  # another layout: a pointer to the converter
         f["episode_0/observations"] = np.zeros((3, 11), np.float32)
-        f["episode_0/actions"] = np.zeros((2, 3), np.float32)
     with pytest.raises(SystemExit) as e:
         wm.load_dataset(str(tmp_path / "minari.hdf5"), "Hopper-v4")
-    _one_line_error(e, "minari.hdf5", "Minari episode without terminations, truncations")
+    _one_line_error(e, "minari.hdf5", "no observations, actions, next_observations", "scripts/to_d4rl.py")
 
 
 def test_download_to_temporary_name_then_rename(tmp_path, hopper_file, monkeypatch):
