@@ -12,7 +12,8 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 README = os.path.join(ROOT, "README.md")
 DOC_FILES = [README] + sorted(glob.glob(os.path.join(ROOT, "docs", "**", "*.md"), recursive=True))
-TWO_COMMANDS = ["pip install -r requirements.txt && python rankirl_rank.py --env hopper", "pytest"]
+TWO_COMMANDS = ["pip install -r requirements.txt && python rankirl_rank.py --env hopper",
+                "pytest -n auto --dist loadfile"]
 
 FENCE = re.compile(r"^\s*(```|~~~)")
 HEADING = re.compile(r"^ {0,3}(#{1,6})\s+(.*?)\s*#*\s*$")

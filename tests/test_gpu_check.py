@@ -17,11 +17,6 @@ def test_the_dry_run_passes_every_step_a_cpu_can(tmp_path):  # no "cuda" in its 
     assert all(steps[name]["status"] == "ok" for name in ("pytest", "syncs", "resumes")), steps
     assert steps["syncs"]["counted"] is False and steps["resumes"]["cpu_run_resumed_on_cuda"] == 3
     assert "passed" in steps["pytest"]["summary"]
-    # scripts/benchmark_speed.py is being rewritten to carry its own oneDNN route: until then it calls the variants'
-    # removed onednn_gemm on CPU, and that is the one failure allowed here
-    if "v.onednn_gemm" in open(f"{ROOT}/scripts/benchmark_speed.py").read():
-        assert result.returncode == 1 and "onednn_gemm" in steps["benchmark"]["why"], steps["benchmark"]
-        return
     assert result.returncode == 0, (result.stdout[-3000:], json.dumps(report, indent=1)[-3000:])
     assert steps["benchmark"]["status"] == "ok" and steps["benchmark"]["k0"]["iteration_seconds"] > 0
     assert result.stdout.strip().splitlines()[-1].startswith("gpu_check: 5 of 5 steps ok or skipped")

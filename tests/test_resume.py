@@ -9,6 +9,7 @@ from dataclasses import asdict, replace
 
 import pytest
 import torch
+import tyro
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from conftest import ONE_THREAD, ROOT, load_script
@@ -180,22 +181,26 @@ def test_resume_refuses_another_run(data_flags, tmp_path):
     out = run("rankirl_ml.py", *data_flags, "--iterations", "1", "--output-dir", str(tmp_path))
     assert out.returncode == 0, out.stderr[-2000:]
     run_dir = only_run_dir(tmp_path)
-    for script, extra, needle in [("rankirl_rank.py", [], "run of rankirl_ml.py, not rankirl_rank.py"),
-                                  ("rankirl_ml.py", ["--dataset", "medium"], "--dataset medium-replay, not medium"),
-                                  ("rankirl_ml.py", ["--seed", "7"], "--seed 1, not 7"),
-                                  ("rankirl_ml.py", ["--leader", "ral"], "--leader pal, not ral"),
-                                  ("rankirl_ml.py", ["--num-expert-trajs", "3"], "--num-expert-trajs 4, not 3"),
-                                  # a smaller model buffer would not hold the restored one, a larger one would sample
-                                  # unwritten rows
-                                  ("rankirl_ml.py", ["--rollout-batch-size", "32"], "--rollout-batch-size 64, not 32"),
-                                  ("rankirl_ml.py", ["--model-retain-iterations", "3"],
-                                   "--model-retain-iterations 2, not 3")]:
-        out = run(script, *data_flags, *extra, "--iterations", "2", "--output-dir", str(tmp_path), "--resume", run_dir)
-        assert out.returncode != 0 and "Traceback" not in out.stderr
-        assert needle in out.stderr.strip().splitlines()[-1]
-    out = run("rankirl_ml.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path), "--resume",
-              str(tmp_path / "nothing"))
-    assert out.returncode != 0 and "no checkpoint at" in out.stderr.strip().splitlines()[-1]
+    # on the command line: one line, no traceback
+    out = run("rankirl_rank.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path), "--resume", run_dir)
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    assert "run of rankirl_ml.py, not rankirl_rank.py" in out.stderr.strip().splitlines()[-1]
+    # the same check in-process, flag by flag
+    ml = load_script("rankirl_ml")
+    for extra, needle in [(["--dataset", "medium"], "--dataset medium-replay, not medium"),
+                          (["--seed", "7"], "--seed 1, not 7"),
+                          (["--leader", "ral"], "--leader pal, not ral"),
+                          (["--num-expert-trajs", "3"], "--num-expert-trajs 4, not 3"),
+                          # a smaller model buffer would not hold the restored one, a larger one would sample
+                          # unwritten rows
+                          (["--rollout-batch-size", "32"], "--rollout-batch-size 64, not 32"),
+                          (["--model-retain-iterations", "3"], "--model-retain-iterations 2, not 3")]:
+        args = ml.resolve(tyro.cli(ml.Args, args=[*data_flags, *extra, "--iterations", "2", "--resume", run_dir]))
+        with pytest.raises(SystemExit) as e:
+            ml.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"), args)
+        assert str(e.value).startswith("error: ") and needle in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(SystemExit, match="no checkpoint at"):
+        ml.load_checkpoint(str(tmp_path / "nothing" / "checkpoint.pt"), ml.resolve(ml.Args()))
 
 
 @pytest.mark.parametrize("name", ["rankirl_ml", "rankirl_rank", "rankirl_ml_rank"])

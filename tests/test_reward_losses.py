@@ -196,8 +196,8 @@ def test_reward_l2_gives_the_ml_loss_its_minimum_at_agent_0_and_expert_1_over_c(
     for c in (0.0, 0.2):  # 0.2, not the default 0.1, so that the expert's optimum 1/c = 5 lies inside the clamp
         torch.manual_seed(0)
         net = ml.RewardNet(14, 0)
-        optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
-        info = ml.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 1000, None,
+        optimizer = torch.optim.Adam(net.parameters(), lr=3e-3)
+        info = ml.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 300, None,
                                 ml.Args(reward_l2=c))
         means[c] = info["agent_mean"].item(), info["expert_mean"].item()
     assert means[0.0][0] < -9.5 and means[0.0][1] > 9.5  # no minimum: both run to the clamp
@@ -211,8 +211,8 @@ def test_ml_plus_rank_minimum_is_shifted_below_the_agents_target():
     agent, agent_mask, expert, expert_mask = fixed_trajectories()
     torch.manual_seed(0)
     net = ml_rank.RewardNet(14, 0)
-    optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
-    info = ml_rank.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 1000, None,
+    optimizer = torch.optim.Adam(net.parameters(), lr=3e-3)
+    info = ml_rank.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 300, None,
                                  ml_rank.Args(rank_coef=3.0, rank_k=5.0))
     assert info["agent_mean"].item() == pytest.approx(-1, abs=0.1)
     assert info["expert_mean"].item() == pytest.approx(6, abs=0.1)

@@ -85,9 +85,9 @@ def test_plot_results_draws_a_png(tmp_path):
 
 def test_learning_check_pipeline_at_a_tiny_budget(tmp_path):
     env = {**ONE_THREAD, "PYTHON": sys.executable, "ENV": "hopper", "ENV_ID": "Hopper-v4", "COLLECT": "1",
-           "SAC_STEPS": "1500",
+           "SAC_STEPS": "600",
            "ITERATIONS": "2",
-           "COLLECT_FLAGS": "--learning-starts 500 --snapshot-every 500 --snapshot-eval-episodes 1 --random-size 600 "
+           "COLLECT_FLAGS": "--learning-starts 400 --snapshot-every 200 --snapshot-eval-episodes 1 --random-size 600 "
                             "--medium-size 600 --expert-size 2500",
            "WORLD_MODEL_FLAGS": "--max-epochs 1",
            "VARIANT_FLAGS": "--rollout-batch-size 64 --rollout-length 3 --policy-steps 5 --eval-every 1 "

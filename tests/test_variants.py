@@ -11,6 +11,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+import tyro
 
 from conftest import ONE_THREAD, ROOT, collect_episodes, load_script, write_d4rl
 
@@ -605,43 +606,54 @@ def _clean_error(out, *needles):
         assert needle in last, (needle, last)
 
 
+def _one_line_error(excinfo, *needles):
+    message = str(excinfo.value)
+    assert "\n" not in message and message.startswith("error: "), message
+    for needle in needles:
+        assert needle in message, (needle, message)
+
+
 def test_bad_input_gives_clean_errors(tmp_path, hopper_file, hopper_expert_file, world_model_file):
     base = ["--env", "hopper", "--dataset-path", hopper_file, "--output-dir", str(tmp_path), *SMOKE]
+    # on the command line: the last line of stderr, no traceback
     _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", str(tmp_path / "no_expert.hdf5"),
                             "--world-model-path", world_model_file),
                  "no_expert.hdf5", "no such file")
-    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path",
-                            world_model_file,
-                            "--num-expert-trajs", "100000"), "--num-expert-trajs 100000", "has only")
+    # the same SystemExit messages, raised in-process by the functions the main block calls first
+    ml, rank, ml_rank = (load_script(name) for name in VARIANTS)
+    with pytest.raises(SystemExit) as e:
+        ml.load_expert_trajectories(hopper_expert_file, "Hopper-v4", 100000, 20)
+    _one_line_error(e, "--num-expert-trajs 100000", "has only")
+    cases = [(ml, ["--rollout-length", "0"], "--rollout-length 0", "at least 1"),
+             (ml, ["--real-ratio", "1.5"], "--real-ratio 1.5"),
+             (ml, ["--expert-start-ratio", "-0.1"], "--expert-start-ratio -0.1", "[0, 1)"),
+             (ml_rank, ["--reward-patience", "-1"], "--reward-patience -1", "at least 0"),
+             (ml, ["--reward-l2", "-0.5"], "--reward-l2 -0.5", "at least 0"),  # no minimum: unbounded
+             (ml_rank, ["--rank-coef", "-1"], "--rank-coef -1.0", "at least 0"),
+             (ml, ["--cuda-graph-updates", "5"], "--cuda-graph-updates 5", "needs a CUDA device"),  # SMOKE: --no-cuda
+             (rank, ["--cuda-graph-updates", "-1"], "--cuda-graph-updates -1"),
+             (rank, ["--rank-levels", "1"], "--rank-levels 1", "at least 2"),
+             (ml_rank, ["--rank-levels", "1"], "--rank-levels 1", "at least 2")]
+    # counts a modulo divides by: a 0 must not reach the loop
+    cases += [(rank, [flag, "0"], f"{flag} 0", "at least 1")
+              for flag in ("--eval-every", "--save-every", "--reward-every")]
+    for script, flags, *needles in cases:
+        with pytest.raises(SystemExit) as e:
+            script.resolve(tyro.cli(script.Args, args=base + flags))
+        _one_line_error(e, *needles)
     wm = load_script("world_model")
     other = str(tmp_path / "walker.pt")
     wm.save_world_model(other, wm.GaussianEnsemble(17, 6, hidden_dim=8), config=dict(obs_dim=17, act_dim=6,
                                                                                      num_members=7, num_elites=5,
                         hidden_dim=8, num_layers=4), env="walker2d")
-    _clean_error(run_script("rankirl_ml", *base, "--rollout-length", "0"), "--rollout-length 0", "at least 1")
-    _clean_error(run_script("rankirl_ml", *base, "--real-ratio", "1.5"), "--real-ratio 1.5")
-    _clean_error(run_script("rankirl_ml", *base, "--expert-start-ratio", "-0.1"), "--expert-start-ratio -0.1", "[0, 1)")
-    # counts a modulo divides by: a 0 must not reach the loop
-    for flag in ("--eval-every", "--save-every", "--reward-every"):
-        _clean_error(run_script("rankirl_rank", *base, flag, "0"), f"{flag} 0", "at least 1")
-    _clean_error(run_script("rankirl_ml_rank", *base, "--reward-patience", "-1"), "--reward-patience -1", "at least 0")
-    # no minimum: unbounded
-    _clean_error(run_script("rankirl_ml", *base, "--reward-l2", "-0.5"), "--reward-l2 -0.5", "at least 0")
-    _clean_error(run_script("rankirl_ml_rank", *base, "--rank-coef", "-1"), "--rank-coef -1.0", "at least 0")
-    _clean_error(run_script("rankirl_ml", *base, "--cuda-graph-updates", "5"), "--cuda-graph-updates 5",
-                 "needs a CUDA device")  # SMOKE: --no-cuda
-    _clean_error(run_script("rankirl_rank", *base, "--cuda-graph-updates", "-1"), "--cuda-graph-updates -1")
-    for script in ("rankirl_rank", "rankirl_ml_rank"):
-        _clean_error(run_script(script, *base, "--rank-levels", "1"), "--rank-levels 1", "at least 2")
-    base[base.index("--num-expert-trajs") + 1] = "3"
-    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path",
-                            other),
-                 "walker.pt", "walker2d", "not hopper")
+    with pytest.raises(SystemExit) as e:
+        ml.load_world_model(other, "hopper", 11, 3, torch.device("cpu"), hopper_file)
+    _one_line_error(e, "walker.pt", "walker2d", "not hopper")
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"not a checkpoint")
-    _clean_error(run_script("rankirl_ml", *base, "--expert-dataset-path", hopper_expert_file, "--world-model-path",
-                            str(corrupt)),
-                 "corrupt.pt", "not a rankirl world model")
+    with pytest.raises(SystemExit) as e:
+        ml.load_world_model(str(corrupt), "hopper", 11, 3, torch.device("cpu"), hopper_file)
+    _one_line_error(e, "corrupt.pt", "not a rankirl world model")
 
 
 # ---- CUDA: these run only where a GPU is (CI here has none); one command runs them and the GPU benchmark:
