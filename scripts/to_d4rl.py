@@ -75,7 +75,8 @@ def convert(source: str, target: str) -> int:
     os.makedirs(os.path.dirname(os.path.abspath(target)), exist_ok=True)
     with h5py.File(target + ".tmp", "w") as f:
         for key, value in table.items():
-            f.create_dataset(key, data=value if value.dtype == bool else value.astype(np.float32), compression="gzip")
+            f.create_dataset(key, data=value if value.dtype == bool else value.astype(np.float32), compression="gzip",
+                             compression_opts=9, shuffle=True)
     os.replace(target + ".tmp", target)
     return len(table["observations"])
 
