@@ -435,7 +435,7 @@ class Progress:
 
     def __init__(self, args: Args, world_models: List[JobSpec], runs: List[JobSpec]):
         self.args, self.world_models, self.runs = args, world_models, runs
-        self.sources = {(s.env, s.dataset): score_source(args, s.env, s.dataset) for s in world_models}
+        self.sources = {(s.env, s.dataset): score_source(args, s.env, s.dataset) for s in world_models + runs}
         self.last_text, self.last_counts, self.last_time = None, None, 0.0
 
     def latest(self, spec: JobSpec) -> str:
@@ -578,7 +578,7 @@ def run_slurm(args: Args, world_models: List[JobSpec], runs: List[JobSpec]) -> O
         if shutil.which(tool) is None:
             raise SystemExit(f"error: --executor slurm: {tool} not found here; run grid.py on a SLURM login node "
                              "(scripts/local_slurm.sh start makes a one-node cluster on this machine)")
-    out = world_models[0].out
+    out = (world_models + runs)[0].out
     live = squeue_states()
     executor = submitit.SlurmExecutor(folder=os.path.join(out, "submitit"), max_num_timeout=args.slurm_max_timeouts)
     extra = dict(item.split("=", 1) if "=" in item else (item, True) for item in shlex.split(args.slurm_additional))
@@ -842,6 +842,9 @@ if __name__ == "__main__":
     check_args(args)
     out = os.path.abspath(args.output_dir)
     world_models, runs = make_specs(args, out, variant_flags)
+    # runs committed without their world models (another machine): one whose runs have all finished is not trained
+    world_models = [w for w in world_models if os.path.isfile(w.world_model_path) or any(
+        find_run(out, r.key, r.iterations)[0] != "finished" for r in runs if (r.env, r.dataset) == (w.env, w.dataset))]
     counts = [f"{len(getattr(args, f))} {f[:-1]}{'s' * (len(getattr(args, f)) > 1)}"
               for f in ("variants", "envs", "datasets", "seeds")]
     print(f"grid: {' x '.join(counts)} = {len(runs)} runs of {args.iterations} iterations and {len(world_models)} "

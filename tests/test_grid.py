@@ -210,7 +210,7 @@ def test_results_carry_each_cells_swing_and_dips(grid, tmp_path):
 
 
 # ---- end to end on this machine ----
-def test_local_grid_runs_world_model_first_then_the_runs_and_writes_the_results(unbroken, data, grid):
+def test_local_grid_runs_world_model_first_then_the_runs_and_writes_the_results(unbroken, data, grid, tmp_path):
     out, result = unbroken
     assert os.path.isfile(out / "world_models" / "hopper-medium-replay.pt")
     world_model_log = (out / "logs" / "world_model__hopper-medium-replay.log").read_text()
@@ -253,6 +253,15 @@ def test_local_grid_runs_world_model_first_then_the_runs_and_writes_the_results(
     assert only.returncode == 0 and (out / "results.md").read_text() == md, only.stderr[-2000:]
     assert (out / "results_iqm.png").exists() and "== grid.py" not in only.stdout
     assert all((out / "logs" / f"{k}.log").read_text().count("== grid.py") == 1 for k in KEYS)
+    # the runs committed without their world model (another machine): nothing to train, nothing to run
+    model = out / "world_models" / "hopper-medium-replay.pt"
+    model.rename(tmp_path / "model.pt")
+    try:
+        bare = run_grid(out, data, "--max-parallel", "2")
+    finally:
+        (tmp_path / "model.pt").rename(model)
+    assert bare.returncode == 0 and "world model hopper-medium-replay" not in bare.stdout, bare.stdout[-2000:]
+    assert bare.stdout.count(", skipped") == 4 and (out / "results.md").read_text() == md
 
 
 def test_local_grid_stopped_halfway_resumes_to_the_same_results(unbroken, data, tmp_path):

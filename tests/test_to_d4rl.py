@@ -43,6 +43,16 @@ def test_without_next_observations_the_next_row_is_s_prime_inside_an_episode(tmp
     assert not np.allclose(data["next_observations"][ends[0]], data["observations"][ends[0] + 1])
 
 
+def test_a_last_row_without_an_end_flag_is_dropped(tmp_path, hopper_episodes):
+    episodes = hopper_episodes[:5]
+    path = write_d4rl(tmp_path / "x.hdf5", episodes, with_next_observations=False)
+    with h5py.File(path, "r+") as f:  # the file stops mid-episode: its last step has no known s'
+        f["terminals"][-1], f["timeouts"][-1] = False, False
+    to_d4rl.convert(str(path), str(tmp_path / "c.hdf5"))
+    data = wm.load_dataset(str(tmp_path / "c.hdf5"), "Hopper-v4")
+    assert len(data["observations"]) == sum(len(e) for e in episodes) - len(episodes)
+
+
 def test_bad_sources_give_one_line_errors(tmp_path, hopper_file):
     with h5py.File(tmp_path / "minari.hdf5", "w") as f:
         f["episode_0/observations"] = np.zeros((3, 11), np.float32)

@@ -415,15 +415,6 @@ def test_train_nll_is_per_member(hopper_file):
     assert result["train_nll"][0] == pytest.approx(summed / 4, rel=0.15)
 
 
-def test_a_last_row_without_an_end_flag_is_dropped_without_next_observations(tmp_path, hopper_episodes):
-    episodes = hopper_episodes[:5]
-    path = write_d4rl(tmp_path / "x.hdf5", episodes, with_next_observations=False)
-    with h5py.File(path, "r+") as f:  # the file stops mid-episode: its last step has no known s'
-        f["terminals"][-1], f["timeouts"][-1] = False, False
-    data = wm.load_dataset(str(path), "Hopper-v4")
-    assert len(data["observations"]) == sum(len(e) for e in episodes) - len(episodes)
-
-
 def test_find_dataset_uses_a_file_already_in_the_data_dir(tmp_path, hopper_file, monkeypatch):
     name = "hopper_medium_replay-v2.hdf5"
     os.symlink(hopper_file, tmp_path / name)
