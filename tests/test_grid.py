@@ -355,12 +355,13 @@ def slurm_job(out, key):
 
 
 def release_requeued(job_id, env, timeout=120):
-    """SLURM holds a requeued job 2 minutes (its begin time) before it may run again: here it may at once."""
+    """SLURM holds a requeued job 2 minutes (its begin time) before it may run again: here 10 seconds, enough for the
+    node to clean up the job's first run (started again at once, it can fail with "Job credential revoked")."""
     start = time.time()
     while time.time() - start < timeout:
         state = subprocess.run(["squeue", "-h", "-j", job_id, "-o", "%T"], capture_output=True, text=True, env=env)
         if state.stdout.strip() == "PENDING":
-            subprocess.run(["scontrol", "update", f"jobid={job_id}", "StartTime=now"], check=True, env=env)
+            subprocess.run(["scontrol", "update", f"jobid={job_id}", "StartTime=now+10"], check=True, env=env)
             return
         time.sleep(0.2)
     raise AssertionError(f"SLURM job {job_id} was not requeued within {timeout} s")
