@@ -30,6 +30,14 @@ def load_script(name: str):
     return module
 
 
+def one_line_error(excinfo, *needles):
+    """A SystemExit's message: one line, starting "error: ", holding every needle."""
+    message = str(excinfo.value)
+    assert "\n" not in message and message.startswith("error: "), message
+    for needle in needles:
+        assert needle in message, (needle, message)
+
+
 def collect_episodes(env_id: str, num_steps: int, seed: int, policy=None, max_episode_steps=None):
     """Episodes of a policy (default: uniform random), as lists of (obs, act, next_obs, reward, terminated,
     truncated)."""

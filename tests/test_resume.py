@@ -12,7 +12,7 @@ import torch
 import tyro
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from conftest import ONE_THREAD, ROOT, load_script
+from conftest import ONE_THREAD, ROOT, load_script, one_line_error
 
 FLAGS = ["--env", "hopper", "--policy-steps", "30", "--rollout-batch-size", "64", "--rollout-length", "5",
          "--eval-every", "1",
@@ -198,7 +198,7 @@ def test_resume_refuses_another_run(data_flags, tmp_path):
         args = ml.resolve(tyro.cli(ml.Args, args=[*data_flags, *extra, "--iterations", "2", "--resume", run_dir]))
         with pytest.raises(SystemExit) as e:
             ml.load_checkpoint(os.path.join(run_dir, "checkpoint.pt"), args)
-        assert str(e.value).startswith("error: ") and needle in str(e.value) and "\n" not in str(e.value)
+        one_line_error(e, needle)
     with pytest.raises(SystemExit, match="no checkpoint at"):
         ml.load_checkpoint(str(tmp_path / "nothing" / "checkpoint.pt"), ml.resolve(ml.Args()))
 

@@ -5,7 +5,7 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import ROOT, load_script, write_d4rl, write_minari
+from conftest import ROOT, load_script, one_line_error, write_d4rl, write_minari
 
 wm = load_script("world_model")
 to_d4rl = load_script("scripts/to_d4rl")
@@ -66,8 +66,6 @@ def test_bad_sources_give_one_line_errors(tmp_path, hopper_file):
     for source, *needles in cases:
         with pytest.raises(SystemExit) as e:
             to_d4rl.convert(str(source), str(tmp_path / "out.hdf5"))
-        message = str(e.value)
-        assert "\n" not in message and message.startswith(f"error: {source}")
-        for needle in needles:
-            assert needle in message, (needle, message)
+        one_line_error(e, *needles)
+        assert str(e.value).startswith(f"error: {source}")
     assert not (tmp_path / "out.hdf5").exists() and not (tmp_path / "out.hdf5.tmp").exists()

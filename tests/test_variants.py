@@ -13,7 +13,7 @@ import pytest
 import torch
 import tyro
 
-from conftest import ONE_THREAD, ROOT, collect_episodes, load_script, write_d4rl
+from conftest import ONE_THREAD, ROOT, collect_episodes, load_script, one_line_error, write_d4rl
 
 VARIANTS = ["rankirl_ml", "rankirl_rank", "rankirl_ml_rank"]
 SMOKE = ["--iterations", "2", "--policy-steps", "10", "--rollout-batch-size", "128", "--eval-every", "1",
@@ -606,13 +606,6 @@ def _clean_error(out, *needles):
         assert needle in last, (needle, last)
 
 
-def _one_line_error(excinfo, *needles):
-    message = str(excinfo.value)
-    assert "\n" not in message and message.startswith("error: "), message
-    for needle in needles:
-        assert needle in message, (needle, message)
-
-
 def test_bad_input_gives_clean_errors(tmp_path, hopper_file, hopper_expert_file, world_model_file):
     base = ["--env", "hopper", "--dataset-path", hopper_file, "--output-dir", str(tmp_path), *SMOKE]
     # on the command line: the last line of stderr, no traceback
@@ -623,7 +616,7 @@ def test_bad_input_gives_clean_errors(tmp_path, hopper_file, hopper_expert_file,
     ml, rank, ml_rank = (load_script(name) for name in VARIANTS)
     with pytest.raises(SystemExit) as e:
         ml.load_expert_trajectories(hopper_expert_file, "Hopper-v4", 100000, 20)
-    _one_line_error(e, "--num-expert-trajs 100000", "has only")
+    one_line_error(e, "--num-expert-trajs 100000", "has only")
     cases = [(ml, ["--rollout-length", "0"], "--rollout-length 0", "at least 1"),
              (ml, ["--real-ratio", "1.5"], "--real-ratio 1.5"),
              (ml, ["--expert-start-ratio", "-0.1"], "--expert-start-ratio -0.1", "[0, 1)"),
@@ -640,7 +633,7 @@ def test_bad_input_gives_clean_errors(tmp_path, hopper_file, hopper_expert_file,
     for script, flags, *needles in cases:
         with pytest.raises(SystemExit) as e:
             script.resolve(tyro.cli(script.Args, args=base + flags))
-        _one_line_error(e, *needles)
+        one_line_error(e, *needles)
     wm = load_script("world_model")
     other = str(tmp_path / "walker.pt")
     wm.save_world_model(other, wm.GaussianEnsemble(17, 6, hidden_dim=8), config=dict(obs_dim=17, act_dim=6,
@@ -648,12 +641,12 @@ def test_bad_input_gives_clean_errors(tmp_path, hopper_file, hopper_expert_file,
                         hidden_dim=8, num_layers=4), env="walker2d")
     with pytest.raises(SystemExit) as e:
         ml.load_world_model(other, "hopper", 11, 3, torch.device("cpu"), hopper_file)
-    _one_line_error(e, "walker.pt", "walker2d", "not hopper")
+    one_line_error(e, "walker.pt", "walker2d", "not hopper")
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"not a checkpoint")
     with pytest.raises(SystemExit) as e:
         ml.load_world_model(str(corrupt), "hopper", 11, 3, torch.device("cpu"), hopper_file)
-    _one_line_error(e, "corrupt.pt", "not a rankirl world model")
+    one_line_error(e, "corrupt.pt", "not a rankirl world model")
 
 
 # ---- CUDA: these run only where a GPU is (CI here has none); one command runs them and the GPU benchmark:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ONE_THREAD, ROOT, collect_episodes, load_script, write_d4rl
+from conftest import ONE_THREAD, ROOT, collect_episodes, load_script, one_line_error, write_d4rl
 
 wm = load_script("world_model")
 
@@ -45,33 +45,26 @@ def test_load_d4rl_layout(hopper_file, hopper_episodes):
     assert (data["terminals"] | data["timeouts"]).sum() == len(hopper_episodes)
 
 
-def _one_line_error(excinfo, *needles):
-    message = str(excinfo.value)
-    assert "\n" not in message and message.startswith("error:")
-    for needle in needles:
-        assert needle in message, (needle, message)
-
-
 def test_bad_files_give_one_line_errors(tmp_path, hopper_file):
     with pytest.raises(SystemExit) as e:
         wm.load_dataset(str(tmp_path / "missing.hdf5"), "Hopper-v4")
-    _one_line_error(e, "missing.hdf5", "no such file")
+    one_line_error(e, "missing.hdf5", "no such file")
 
     (tmp_path / "text.hdf5").write_text("not hdf5")
     with pytest.raises(SystemExit) as e:
         wm.load_dataset(str(tmp_path / "text.hdf5"), "Hopper-v4")
-    _one_line_error(e, "text.hdf5", "not an hdf5")
+    one_line_error(e, "text.hdf5", "not an hdf5")
 
     with h5py.File(tmp_path / "keys.hdf5", "w") as f:
         f["observations"] = np.zeros((5, 11), np.float32)
         f["actions"] = np.zeros((5, 3), np.float32)
     with pytest.raises(SystemExit) as e:
         wm.load_dataset(str(tmp_path / "keys.hdf5"), "Hopper-v4")
-    _one_line_error(e, "keys.hdf5", "terminals", "timeouts")
+    one_line_error(e, "keys.hdf5", "terminals", "timeouts")
 
     with pytest.raises(SystemExit) as e:
         wm.load_dataset(hopper_file, "HalfCheetah-v4")
-    _one_line_error(e, hopper_file, "17")
+    one_line_error(e, hopper_file, "17")
 
 
 def _d4rl_table(path, n=5, obs=None, actions=None, terminals=None):
@@ -93,12 +86,12 @@ def test_malformed_tables_give_one_line_errors(tmp_path):
     for i, (columns, *needles) in enumerate(cases):
         with pytest.raises(SystemExit) as e:
             wm.load_dataset(_d4rl_table(tmp_path / f"bad{i}.hdf5", **columns), "Hopper-v4")
-        _one_line_error(e, f"bad{i}.hdf5", *needles)
+        one_line_error(e, f"bad{i}.hdf5", *needles)
     with h5py.File(tmp_path / "minari.hdf5", "w") as f:  # another layout: a pointer to the converter
         f["episode_0/observations"] = np.zeros((3, 11), np.float32)
     with pytest.raises(SystemExit) as e:
         wm.load_dataset(str(tmp_path / "minari.hdf5"), "Hopper-v4")
-    _one_line_error(e, "minari.hdf5", "no observations, actions, next_observations", "scripts/to_d4rl.py")
+    one_line_error(e, "minari.hdf5", "no observations, actions, next_observations", "scripts/to_d4rl.py")
 
 
 def test_download_to_temporary_name_then_rename(tmp_path, hopper_file, monkeypatch):
@@ -120,7 +113,7 @@ def test_failed_download_names_url_and_place(tmp_path, monkeypatch):
     monkeypatch.setattr(wm, "D4RL_URL", "http://127.0.0.1:9/{file_name}")
     with pytest.raises(SystemExit) as e:
         wm.find_dataset("hopper", "expert", str(tmp_path), None)
-    _one_line_error(e, "http://127.0.0.1:9/hopper_expert-v2.hdf5", str(tmp_path / "hopper_expert-v2.hdf5"))
+    one_line_error(e, "http://127.0.0.1:9/hopper_expert-v2.hdf5", str(tmp_path / "hopper_expert-v2.hdf5"))
     assert os.listdir(tmp_path) == []  # no partial file left
 
 
@@ -148,7 +141,7 @@ def test_truncated_download_is_an_error_and_leaves_no_file(tmp_path, truncating_
     path = tmp_path / "hopper_expert-v2.hdf5"
     with pytest.raises(SystemExit) as e:
         load_script(script).download(f"{truncating_server}/hopper_expert-v2.hdf5", str(path))
-    _one_line_error(e, "got 10 of 1000 bytes", str(path))
+    one_line_error(e, "got 10 of 1000 bytes", str(path))
     assert os.listdir(tmp_path) == []  # neither the file nor its .part
 
 
@@ -254,7 +247,7 @@ def test_save_load_predict_round_trip(tmp_path, fitted):
     assert torch.equal(loaded.elites, model.elites) and torch.equal(loaded.input_std, model.input_std)
     with pytest.raises(SystemExit) as e:
         wm.load_world_model(path, "walker2d", 17, 6, "cpu")
-    _one_line_error(e, path, "hopper")
+    one_line_error(e, path, "hopper")
 
 
 def test_rewards_are_never_read(tmp_path, hopper_episodes):
