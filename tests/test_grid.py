@@ -202,10 +202,11 @@ def test_results_carry_each_cells_swing_and_dips(grid, tmp_path):
             f.write("iteration,normalized_score\n" + "".join(f"{i + 1},{v}\n" for i, v in enumerate(scores)))
     args = grid.Args(envs=["hopper"], datasets=["medium-replay"], variants=["ml"], seeds=[1, 2], iterations=8,
                      score="d4rl", output_dir=str(tmp_path))
-    (cell,) = grid.collect_results(args, str(tmp_path))["cells"]
+    results = grid.collect_results(args, str(tmp_path))
+    (cell,) = results["cells"]
     # the second half is iterations 5-8: seed 1 swings (10 + 40 + 40) / 3 and dips once (20 < median 55 - 30)
     assert cell["swing"] == pytest.approx(((10 + 40 + 40) / 3 + 0) / 2) and cell["dips"] == [1, 0]
-    table = grid.results_markdown(grid.collect_results(args, str(tmp_path)), args)
+    table = grid.results_markdown(results, args)
     assert "| hopper | medium-replay | ML | 1, 2 | 46.7, 50.0 | 48.3 +- 1.7 |" in table and "| 15.0 | 1, 0 |" in table
 
 
