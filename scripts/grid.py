@@ -104,6 +104,9 @@ class Args:
     """say what would be done, do nothing"""
     results_only: bool = False
     """write the results from the runs that have finished, start nothing"""
+    readme: Optional[str] = None
+    """also put the results table into this markdown file, between its lines `<!-- grid.py results: PATH -->` (PATH:
+    this grid's results.md, relative to the file) and `<!-- end of grid.py results -->`"""
 
 
 VARIANT_LABELS = {"ml": "ML", "rank": "Rank", "ml_rank": "ML + Rank"}
@@ -700,6 +703,48 @@ def collect_results(args: Args, out: str) -> dict:
                 missing=missing, curves=curves)
 
 
+def results_table(results: dict, args: Args) -> List[str]:
+    """results.md's first table, the one --readme copies: per (env, dataset) and variant, mean +- std and IQM [CI]."""
+    cells = {(c["env"], c["dataset"], c["variant"]): c for c in results["cells"]}
+    lines = ["| env, world-model data | " + " | ".join(VARIANT_LABELS[v] for v in args.variants) + " |",
+             "|---|" + "---|" * len(args.variants)]
+    for env in args.envs:
+        for dataset in args.datasets:
+            row = []
+            for c in (cells[(env, dataset, variant)] for variant in args.variants):
+                seeds = f"{len(c['seeds'])} seed{'s' * (len(c['seeds']) != 1)}"
+                row.append(f"{c['mean']:.1f} +- {c['std']:.1f}; IQM {fmt_ci(c['iqm'], *c['iqm_ci'])} ({seeds})"
+                           if c["final_scores"] else "no finished run")
+            lines.append(f"| {env}, {dataset} | " + " | ".join(row) + " |")
+    return lines
+
+
+README_START, README_END = "<!-- grid.py results: {} -->", "<!-- end of grid.py results -->"
+
+
+def readme_parts(path: str, out: str) -> tuple:
+    """`path`'s text before and after its block for this grid's results.md (the markers kept): checked at the start."""
+    results_path = os.path.relpath(os.path.join(out, "results.md"), os.path.dirname(os.path.abspath(path)))
+    start = README_START.format(results_path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            head, marker, rest = f.read().partition(start)
+    except OSError as e:
+        raise SystemExit(f"error: --readme {path}: {e.strerror}")
+    if not marker or README_END not in rest:
+        raise SystemExit(f"error: --readme {path}: no lines '{start}' and, below it, '{README_END}'; add them where "
+                         "the table goes")
+    return head + start + "\n", README_END + rest.split(README_END, 1)[1]
+
+
+def update_readme(path: str, out: str, table: List[str]) -> None:
+    """Puts `table` between the markers: the README's results are the grid's, never a hand copy."""
+    head, tail = readme_parts(path, out)
+    with open(path + ".tmp", "w", encoding="utf-8") as f:
+        f.write(head + "\n".join(table) + "\n" + tail)
+    os.replace(path + ".tmp", path)
+
+
 def results_markdown(results: dict, args: Args) -> str:
     """results.md: nothing in it depends on when or how the runs ran (no times, no run directory names), so a grid
     stopped and resumed writes the same file as one that ran straight through."""
@@ -715,22 +760,12 @@ def results_markdown(results: dict, args: Args) -> str:
              "three evaluations. Per cell: mean +- std over seeds (ddof 0), and the interquartile mean (IQM, the 25% "
              f"trimmed mean) with its {boot['confidence']:.0%} stratified bootstrap confidence interval (rliable, "
              f"{boot['reps']} resamples, seed {boot['seed']}; Agarwal et al., NeurIPS 2021).", "",
-             "| env, world-model data | " + " | ".join(VARIANT_LABELS[v] for v in args.variants) + " |",
-             "|---|" + "---|" * len(args.variants)]
-    for env in args.envs:
-        for dataset in args.datasets:
-            row = []
-            for variant in args.variants:
-                c = next(c for c in cells if (c["env"], c["dataset"], c["variant"]) == (env, dataset, variant))
-                row.append(f"{c['mean']:.1f} +- {c['std']:.1f}; IQM {fmt_ci(c['iqm'], *c['iqm_ci'])} "
-                           f"({len(c['seeds'])} seeds)" if c["final_scores"] else "no finished run")
-            lines.append(f"| {env}, {dataset} | " + " | ".join(row) + " |")
-    lines += ["", "## Per (env, dataset, variant)", "",
-              "Stability over each run's second half (scripts/plot_results.py's `stability`): `swing`, the mean "
-              "absolute change between consecutive evaluations, averaged over seeds; `dips`, evaluations more than "
-              f"{plot_results.DIP_POINTS} points below their half's median, per seed.", "",
-              "| env | dataset | variant | seeds | final scores | mean +- std | IQM [95% CI] | swing | dips |",
-              "|---|---|---|---|---|---|---|---|---|"]
+             *results_table(results, args), "", "## Per (env, dataset, variant)", "",
+             "Stability over each run's second half (scripts/plot_results.py's `stability`): `swing`, the mean "
+             "absolute change between consecutive evaluations, averaged over seeds; `dips`, evaluations more than "
+             f"{plot_results.DIP_POINTS} points below their half's median, per seed.", "",
+             "| env | dataset | variant | seeds | final scores | mean +- std | IQM [95% CI] | swing | dips |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for c in cells:
         swing = "-" if c.get("swing") is None else f"{c['swing']:.1f}"
         stats = (f"{c['mean']:.1f} +- {c['std']:.1f} | {fmt_ci(c['iqm'], *c['iqm_ci'])} | {swing} | "
@@ -792,12 +827,15 @@ def write_results(args: Args, out: str) -> dict:
         with open(os.path.join(out, name + ".tmp"), "w") as f:
             f.write(content)
         os.replace(os.path.join(out, name + ".tmp"), os.path.join(out, name))
+    if args.readme:
+        update_readme(args.readme, out, results_table(results, args))
     if curves:
         plot_iqm(results, args, os.path.join(out, "results_iqm.png"))
         plot_results.plot_curves(curves, os.path.join(out, "learning_curves.png"), "normalized_score")
     print(text)
     print(f"wrote {os.path.join(out, 'results.md')}, results.json"
-          + (", results_iqm.png, learning_curves.png" if curves else ""))
+          + (", results_iqm.png, learning_curves.png" if curves else "") + (f"; its table into {args.readme}"
+                                                                           if args.readme else ""))
     return results
 
 
@@ -854,6 +892,8 @@ if __name__ == "__main__":
         for spec in world_models + runs:
             print(f"{label(spec)}: {describe(spec)}")
         sys.exit(0)
+    if args.readme:  # a missing block stops the grid now, not after its runs
+        readme_parts(args.readme, out)
     if args.results_only:
         write_results(args, out)
         sys.exit(0)

@@ -126,3 +126,48 @@ def test_a_broken_link_is_caught(tmp_path):
     found = broken_links(str(tmp_path / "README.md"), root=str(tmp_path))
     assert [entry.split(": ", 1)[1].split(" (")[0] for entry in found] == [
         "docs/missing.md", "docs/page.md#nowhere", "docs/b.png", "#bottom"]
+
+
+GRID_BLOCK = re.compile(r"^<!-- grid\.py results: (\S+) -->\n(.*?)^<!-- end of grid\.py results -->", re.S | re.M)
+
+
+def stale_result_blocks(path: str) -> list:
+    """'file: results path (why)' for each grid.py results block whose table is not its results.md's first table."""
+    with open(path, encoding="utf-8") as f:
+        text = f.read()
+    stale = []
+    for m in GRID_BLOCK.finditer(text):
+        source = os.path.join(os.path.dirname(path), m.group(1))
+        if not os.path.isfile(source):
+            stale.append(f"{os.path.basename(path)}: {m.group(1)} (no such file)")
+            continue
+        with open(source, encoding="utf-8") as f:
+            lines = f.read().splitlines()
+        start = next((i for i, line in enumerate(lines) if line.startswith("|")), len(lines))
+        table = lines[start:next((i for i in range(start, len(lines)) if not lines[i].startswith("|")), len(lines))]
+        if not table or m.group(2).splitlines() != table:
+            stale.append(f"{os.path.basename(path)}: {m.group(1)} (not its first table; rerun its grid.py command "
+                         "with --results-only --readme)")
+    return stale
+
+
+@pytest.mark.parametrize("path", DOC_FILES, ids=lambda p: os.path.relpath(p, ROOT))
+def test_results_tables_are_the_grids_own(path):
+    assert stale_result_blocks(path) == []
+
+
+def test_readme_shows_a_grids_results():
+    with open(README, encoding="utf-8") as f:
+        assert GRID_BLOCK.search(f.read()), "README.md has no grid.py results block"
+
+
+def test_a_stale_results_table_is_caught(tmp_path):
+    (tmp_path / "results.md").write_text("# Results\n\nintro\n\n| a | b |\n|---|---|\n| x | 1.0 |\n\n| other |\n")
+    block = "<!-- grid.py results: results.md -->\n{}<!-- end of grid.py results -->\n"
+    (tmp_path / "README.md").write_text(block.format("| a | b |\n|---|---|\n| x | 1.0 |\n"))
+    assert stale_result_blocks(str(tmp_path / "README.md")) == []
+    (tmp_path / "README.md").write_text(block.format("| a | b |\n|---|---|\n| x | 2.0 |\n"))
+    assert stale_result_blocks(str(tmp_path / "README.md")) == [
+        "README.md: results.md (not its first table; rerun its grid.py command with --results-only --readme)"]
+    (tmp_path / "README.md").write_text(block.format("").replace("results.md", "gone.md", 1))
+    assert stale_result_blocks(str(tmp_path / "README.md")) == ["README.md: gone.md (no such file)"]

@@ -210,6 +210,36 @@ def test_results_carry_each_cells_swing_and_dips(grid, tmp_path):
     assert "| hopper | medium-replay | ML | 1, 2 | 46.7, 50.0 | 48.3 +- 1.7 |" in table and "| 15.0 | 1, 0 |" in table
 
 
+
+def test_readme_gets_the_results_table_between_its_markers(grid, tmp_path):
+    out = tmp_path / "grid"
+    for seed, scores in {1: [40, 50, 60], 2: [70, 80, 90]}.items():
+        run_dir = fake_run(out, f"hopper-medium-replay__rankirl_ml__{seed}", seed, None, False)
+        with open(os.path.join(run_dir, "progress.csv"), "w") as f:
+            f.write("iteration,normalized_score\n" + "".join(f"{i + 1},{v}\n" for i, v in enumerate(scores)))
+    readme = tmp_path / "README.md"
+    before, after = "# Title\n\nText.\n", "\nMore text.\n"
+    readme.write_text(before + "<!-- grid.py results: grid/results.md -->\nold table\n"
+                      "<!-- end of grid.py results -->" + after)
+    args = grid.Args(envs=["hopper"], datasets=["medium-replay"], variants=["ml", "rank"], seeds=[1, 2], iterations=3,
+                     score="d4rl", output_dir=str(out), readme=str(readme))
+    results = grid.write_results(args, str(out))
+    table = grid.results_table(results, args)
+    assert table[2].startswith("| hopper, medium-replay | 65.0 +- 15.0; IQM 65.0 [") and table[2].endswith(
+        "(2 seeds) | no finished run |")
+    assert (out / "results.md").read_text().split("\n\n")[2] == "\n".join(table)  # the first table of results.md
+    expected = (before + "<!-- grid.py results: grid/results.md -->\n" + "\n".join(table) + "\n"
+                "<!-- end of grid.py results -->" + after)
+    assert readme.read_text() == expected
+    grid.update_readme(str(readme), str(out), table)  # again: the same file
+    assert readme.read_text() == expected and not os.path.exists(str(readme) + ".tmp")
+    readme.write_text("# No block\n")
+    with pytest.raises(SystemExit, match=re.escape(f"error: --readme {readme}: no lines '<!-- grid.py results: "
+                                                   "grid/results.md -->' and, below it, '<!-- end of grid.py "
+                                                   "results -->'; add them where the table goes")):
+        grid.readme_parts(str(readme), str(out))
+    assert readme.read_text() == "# No block\n"
+
 # ---- end to end on this machine ----
 def test_local_grid_runs_world_model_first_then_the_runs_and_writes_the_results(unbroken, data, grid, tmp_path):
     out, result = unbroken
