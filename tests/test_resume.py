@@ -216,7 +216,9 @@ def test_resume_checks_the_world_model_and_the_shapes_it_restores(tmp_path, name
                                ("rollout_length", 6, "--rollout-length 5, not 6"),
                                ("reward_horizon", 30, "--reward-horizon 20, not 30"),
                                ("env", "walker2d", "--env hopper, not walker2d"),
-                               ("expert_dataset_path", "e.hdf5", "--expert-dataset-path None, not e.hdf5")]:
+                               ("expert_dataset_path", "e.hdf5", "--expert-dataset-path None, not e.hdf5"),
+                               # the reward net's parameters and optimizer groups differ
+                               ("absorbing", True, "--absorbing False, not True")]:
         with pytest.raises(SystemExit, match=needle):
             script.load_checkpoint(path, replace(args, **{key: value}))
 

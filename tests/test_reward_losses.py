@@ -18,6 +18,19 @@ def fixed_trajectories(n=8, horizon=25, dim=14, seed=0):
     return agent, agent_mask, expert, torch.ones(n, horizon, dtype=torch.bool)
 
 
+class Fixed:
+    """A fixed reward r(s, a) = fn(sa), called as the losses call a reward net; r(s_abs) = `absorbing`."""
+
+    def __init__(self, fn, absorbing=0.0):
+        self.fn, self.absorbing = fn, torch.tensor(absorbing)
+
+    def __call__(self, sa):
+        return self.fn(sa)
+
+    def absorbing_reward(self):
+        return self.absorbing
+
+
 def loss_of(module, net, agent, agent_mask, expert, expert_mask, args):
     """A variant's reward loss on these steps, as update_reward calls it: its inputs gathered, then the loss."""
     return module.reward_loss(net, module.reward_inputs(agent, agent_mask, expert, expert_mask, args), args)
@@ -64,11 +77,11 @@ def test_ranking_loss_is_zero_when_the_reward_equals_the_targets(beta):
     mask = torch.ones(3, 10, dtype=torch.bool)
     k = args.rank_k
     reward = (lambda sa: k * sa[:, 0]) if beta == 0 else (lambda sa: k * torch.expm1(beta * sa[:, 0]) / np.expm1(beta))
-    loss, r_agent, r_expert = loss_of(rank, reward, agent, mask, expert, mask, args)
+    loss, r_agent, r_expert = loss_of(rank, Fixed(reward), agent, mask, expert, mask, args)
     assert loss.item() == pytest.approx(0.0, abs=1e-9)
     assert r_agent.item() == 0.0 and r_expert.item() == pytest.approx(k)
     # off by one everywhere: every level's squared error is 1
-    loss = loss_of(rank, lambda sa: reward(sa) + 1, agent, mask, expert, mask, args)[0]
+    loss = loss_of(rank, Fixed(lambda sa: reward(sa) + 1), agent, mask, expert, mask, args)[0]
     assert loss.item() == pytest.approx(1.0, rel=1e-5)
 
 
@@ -155,7 +168,7 @@ def test_ranking_loss_written_out_on_padded_demonstrations(module):
     expert_mask[:, 20:] = False  # demos shorter than the horizon: their padding must never be read
     expert[~expert_mask] = float("nan")
     args = module.Args()
-    net = lambda sa: sa[:, 0] + 2 * sa[:, 1]  # any function of (s, a) will do
+    net = Fixed(lambda sa: sa[:, 0] + 2 * sa[:, 1])  # any function of (s, a) will do
     loss, r_agent, r_expert = module.ranking_loss(net, module.reward_inputs(agent, agent_mask, expert, expert_mask,
                                                                             args))
     targets = module.rank_targets(args.rank_levels, args.rank_k, args.rank_beta)
@@ -189,7 +202,7 @@ def test_one_ml_step_raises_expert_reward_relative_to_agent():
 
 def test_reward_l2_gives_the_ml_loss_its_minimum_at_agent_0_and_expert_1_over_c():
     agent, agent_mask, expert, expert_mask = fixed_trajectories()
-    constant = lambda value: (lambda sa: torch.full((len(sa),), value))
+    constant = lambda value: Fixed(lambda sa: torch.full((len(sa),), value))
     loss = loss_of(ml, constant(2.0), agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.1))[0]
     assert loss.item() == pytest.approx(0.1 * 2 * (2.0 - 5.0) ** 2)  # the ML part is 0 for a constant reward
     means = {}
@@ -221,7 +234,7 @@ def test_ml_plus_rank_minimum_is_shifted_below_the_agents_target():
 def test_ml_plus_rank_is_the_sum():
     agent, agent_mask, expert, expert_mask = fixed_trajectories()
     args = ml_rank.Args(rank_coef=0.5)
-    net = lambda sa: sa[:, 0] + 0.1 * sa[:, 1]  # any fixed reward
+    net = Fixed(lambda sa: sa[:, 0] + 0.1 * sa[:, 1])  # any fixed reward
     # eq. 3 alone: the ranking term bounds it
     ml_part = loss_of(ml, net, agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.0))[0]
     rank_part = loss_of(rank, net, agent, agent_mask, expert, expert_mask, args)[0]
@@ -236,7 +249,7 @@ def test_ml_loss_written_out_on_padded_demonstrations():
     expert_mask = torch.ones(4, 6, dtype=torch.bool)
     expert_mask[:, 4:] = False
     expert[~expert_mask] = float("nan")  # padding must never be read
-    loss, _, _ = loss_of(ml, lambda sa: sa[:, 0], agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.1))
+    loss, _, _ = loss_of(ml, Fixed(lambda sa: sa[:, 0]), agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.1))
     a, e = agent[agent_mask][:, 0], expert[expert_mask][:, 0]  # eq. 3, plus c (r - m)^2 on both sides, m = 1 / (2c) = 5
     torch.testing.assert_close(loss, a.mean() - e.mean() + 0.1 * ((a - 5).pow(2).mean() + (e - 5).pow(2).mean()))
 
@@ -273,7 +286,7 @@ def test_default_targets_are_rank_games_for_mujoco(module):
 
 def test_ml_plus_rank_weighs_the_two_terms_equally_by_default():
     agent, agent_mask, expert, expert_mask = fixed_trajectories()
-    net = lambda sa: sa[:, 0] + 0.1 * sa[:, 1]
+    net = Fixed(lambda sa: sa[:, 0] + 0.1 * sa[:, 1])
     args = ml_rank.Args()
     ml_part = loss_of(ml, net, agent, agent_mask, expert, expert_mask, ml.Args(reward_l2=0.0))[0]
     rank_part = loss_of(rank, net, agent, agent_mask, expert, expert_mask, args)[0]
@@ -339,3 +352,81 @@ def test_a_pal_reward_update_gathers_its_inputs_once_not_per_step(module, monkey
         counts[steps] = {e.key: e.count for e in profile.key_averages()}
     assert counts[2]["aten::nonzero"] == counts[6]["aten::nonzero"] > 0  # no gather per step
     assert built == ([1, 1] * 2 if hasattr(module, "rank_targets") else [])  # targets: fit and held out, per update
+
+
+# ---- the absorbing state (--absorbing): s_abs's steps at one learned scalar r_abs ----
+@pytest.mark.parametrize("module", [ml, rank, ml_rank])
+def test_with_absorbing_is_the_mean_with_the_repeated_rows(module):
+    values, x = torch.randn(7), torch.tensor(2.5)
+    torch.testing.assert_close(module.with_absorbing(values, x, 3), torch.cat([values, x.repeat(3)]).mean())
+    assert torch.equal(module.with_absorbing(values, x, 0), values.mean())  # none: the plain mean, bit for bit
+
+
+@pytest.mark.parametrize("module", [ml, rank, ml_rank])
+def test_absorbing_steps_enter_each_loss_as_unmixed_rows_of_r_abs(module):
+    """Counted s_abs steps give the loss of explicit rows whose reward is r_abs, added to the agent's and the expert's
+    steps and never mixed."""
+    agent, agent_mask, expert, expert_mask = fixed_trajectories()
+    args = module.Args()
+    net = Fixed(lambda sa: sa[:, 0] + 0.1 * sa[:, 1], absorbing=-1.5)
+    inputs = module.reward_inputs(agent, agent_mask, expert, expert_mask, args)
+    s_abs = torch.zeros(1, agent.shape[-1])
+    s_abs[0, 0] = -1.5  # a row the fixed reward maps to r_abs
+    explicit = dict(inputs, agent=torch.cat([inputs["agent"], s_abs.expand(30, -1)]),
+                    expert=torch.cat([inputs["expert"], s_abs.expand(4, -1)]))
+    counted = dict(inputs, absorbing=(30, 4))
+    torch.testing.assert_close(module.reward_loss(net, counted, args)[0], module.reward_loss(net, explicit, args)[0])
+    plain = module.reward_loss(net, inputs, args)[0]
+    assert not torch.isclose(plain, module.reward_loss(net, counted, args)[0])
+
+
+def r_abs_gradient(module, r_abs, agent_mask, expert_mask, expert_absorbing, agent, expert):
+    """d loss / d r_abs of a variant's loss at this r_abs, the rest of the reward fixed."""
+    args = module.Args(absorbing=True)
+    net = Fixed(lambda sa: sa[:, 0] + 0.1 * sa[:, 1], absorbing=r_abs)
+    net.absorbing.requires_grad_(True)
+    inputs = module.reward_inputs(agent, agent_mask, expert, expert_mask, args)
+    inputs["absorbing"] = int((~agent_mask).sum()), int(expert_absorbing.sum())
+    module.reward_loss(net, inputs, args)[0].backward()
+    return net.absorbing.grad.item()
+
+
+@pytest.mark.parametrize("module, optimum", [(ml, 0.0), (rank, 0.0), (ml_rank, -3.0)])
+def test_r_abs_is_least_at_the_agents_level_where_the_expert_never_ends(module, optimum):
+    """Only the agent ends: the loss is least at r_abs = the agent's optimum, ML's and Rank's 0, ML + Rank's -3 (its ML
+    term pulls the agent's level down by levels / (2 rank_coef)): ending an episode pays what the agent's level does."""
+    agent, agent_mask, expert, expert_mask = fixed_trajectories()
+    no_end = torch.zeros_like(expert_mask)
+    assert r_abs_gradient(module, optimum, agent_mask, expert_mask, no_end, agent, expert) == pytest.approx(0, abs=1e-6)
+    assert r_abs_gradient(module, optimum + 0.5, agent_mask, expert_mask, no_end, agent, expert) > 1e-3
+    assert r_abs_gradient(module, optimum - 0.5, agent_mask, expert_mask, no_end, agent, expert) < -1e-3
+
+
+def test_r_abs_of_rank_weighs_the_agents_and_the_experts_absorbing_steps():
+    """An expert that ends too: Rank's r_abs is least at the mean of the two levels' targets, 0 and k, each weighted
+    by its level's share of absorbing rows."""
+    agent, agent_mask, expert, expert_mask = fixed_trajectories()
+    expert_mask[:4, 15:] = False  # half the demonstrations end at a terminal after 15 steps
+    n_a, n_e = (~agent_mask).sum().item(), (~expert_mask).sum().item()
+    w_a, w_e = n_a / agent_mask.numel(), n_e / expert_mask.numel()
+    optimum = rank.Args().rank_k * w_e / (w_a + w_e)
+    gradient = r_abs_gradient(rank, optimum, agent_mask, expert_mask, ~expert_mask, agent, expert)
+    assert 1 < optimum < 9 and gradient == pytest.approx(0, abs=1e-6)
+
+
+def test_update_reward_learns_r_abs_in_its_own_optimizer_group():
+    """PAL's update as the main loop makes it: r_abs, started at 2, comes to Rank's optimum 0 at its own learning rate
+    (at --reward-lr it could move 0.005 an update at most)."""
+    torch.manual_seed(0)
+    agent, agent_mask, expert, expert_mask = fixed_trajectories(n=4, horizon=12)
+    args = rank.Args(absorbing=True)
+    net = rank.RewardNet(14, 0, absorbing=True)
+    with torch.no_grad():
+        net.absorbing.fill_(2.0)
+    optimizer = torch.optim.Adam([dict(params=list(net.net.parameters())),
+                                  dict(params=[net.absorbing], lr=rank.ABSORBING_LR, weight_decay=0.0)],
+                                 lr=args.reward_lr, weight_decay=args.reward_weight_decay)
+    for _ in range(6):
+        rank.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 50, 100, args,
+                           torch.zeros_like(expert_mask))
+    assert net.absorbing_reward().item() == pytest.approx(0.0, abs=0.2)
