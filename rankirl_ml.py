@@ -548,9 +548,7 @@ class RewardNet(nn.Module):
 
     def absorbing_reward(self) -> torch.Tensor:
         """r_abs (--absorbing), else 0."""
-        if self.absorbing is None:
-            return torch.zeros((), device=self.net[0].weight.device)
-        return self.absorbing[0].clamp(-10, 10)
+        return self.absorbing[0] if self.absorbing is not None else torch.zeros((), device=self.net[0].weight.device)
 
 
 def with_absorbing(values: torch.Tensor, absorbing_value: torch.Tensor, count: int) -> torch.Tensor:
@@ -588,7 +586,7 @@ def reward_loss(reward_net: RewardNet, inputs: dict, args) -> tuple:
 def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps: int,
                   patience: Optional[int], args, expert_absorbing: Optional[torch.Tensor] = None) -> dict:
     """Alg. 1 line 10: `steps` gradient steps on the reward loss; with a `patience` (PAL), until the loss of a
-    held-out fifth (in eval mode, as the policy sees r) stops falling; s_abs's steps count with --absorbing."""
+    held-out fifth (in eval mode, as the policy sees r) stops falling; with --absorbing, s_abs's steps count."""
     holdout = torch.zeros_like(agent_mask)  # [N, H]; none: fit on all, take all `steps`
     if patience:
         holdout = torch.rand(agent_mask.shape, device=agent_mask.device) < 0.2
@@ -598,9 +596,8 @@ def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa,
     fit = reward_inputs(agent_sa, agent_mask & ~holdout, expert_sa, expert_mask & ~holdout, args)
     held_out = reward_inputs(agent_sa, agent_mask & holdout, expert_sa, expert_mask & holdout, args) if patience else {}
     if args.absorbing:  # s_abs's steps; rollouts run all H steps: ~mask is after an end
-        in_abs = (~agent_mask, expert_absorbing)
-        fit["absorbing"] = tuple(int((m & ~holdout).sum()) for m in in_abs)
-        held_out["absorbing"] = tuple(int((m & holdout).sum()) for m in in_abs)
+        for inputs, part in [(fit, ~holdout), (held_out, holdout)][: 2 if patience else 1]:
+            inputs["absorbing"] = tuple(int((m & part).sum()) for m in (~agent_mask, expert_absorbing))
     best, since_best = float("inf"), 0
     for step in range(1, steps + 1):
         reward_net.train()
@@ -608,6 +605,8 @@ def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa,
         reward_optimizer.zero_grad()
         loss.backward()
         reward_optimizer.step()
+        if args.absorbing:  # projected: a clamp in the loss would stop it at a bound
+            reward_net.absorbing.data.clamp_(-10, 10)
         if patience:
             reward_net.eval()
             with torch.no_grad():
@@ -670,15 +669,15 @@ def load_checkpoint(path: str, args: Args) -> dict:
         raise SystemExit(f"error: {path} is a run of {checkpoint['variant']}, not {os.path.basename(__file__)}; "
                          "resume it with that script")
     for key in RUN_IDENTITY:
-        if checkpoint["args"][key] != getattr(args, key):
-            raise SystemExit(f"error: {path} was run with --{key.replace('_', '-')} {checkpoint['args'][key]}, "
-                             f"not {getattr(args, key)}; resume with the original run's flags")
+        saved = checkpoint["args"].get(key, getattr(Args, key))  # newer than the run: its default
+        if saved != getattr(args, key):
+            raise SystemExit(f"error: {path} was run with --{key.replace('_', '-')} {saved}, not {getattr(args, key)}; "
+                             "resume with the original run's flags")
     return checkpoint
 
 
 def save_run(path: str, modules: dict, log_alpha, buffer: ModelBuffer, device, **state) -> None:
-    """All the next iteration depends on, RNG states too: a resumed run goes on as the unbroken one. Renamed into
-    place: a crash leaves the last checkpoint."""
+    """All the next iteration depends on, RNG states too; renamed into place: a crash leaves the last one."""
     rng = dict(torch=torch.get_rng_state(), numpy=np.random.get_state(), random=random.getstate(),
                cuda=torch.cuda.get_rng_state() if device.type == "cuda" else None)
     torch.save(dict(**{name: module.state_dict() for name, module in modules.items()}, log_alpha=log_alpha.detach(),

@@ -221,6 +221,12 @@ def test_resume_checks_the_world_model_and_the_shapes_it_restores(tmp_path, name
                                ("absorbing", True, "--absorbing False, not True")]:
         with pytest.raises(SystemExit, match=needle):
             script.load_checkpoint(path, replace(args, **{key: value}))
+    # a run from before --absorbing existed ran without it
+    older = dict(variant=f"{name}.py", args={k: v for k, v in asdict(args).items() if k != "absorbing"})
+    torch.save(older, path)
+    assert script.load_checkpoint(path, args)["args"] == older["args"]
+    with pytest.raises(SystemExit, match="--absorbing False, not True"):
+        script.load_checkpoint(path, replace(args, absorbing=True))
 
 
 def test_resumed_wall_time_continues_from_the_checkpoint(data_flags, tmp_path):

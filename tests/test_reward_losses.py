@@ -414,19 +414,60 @@ def test_r_abs_of_rank_weighs_the_agents_and_the_experts_absorbing_steps():
     assert 1 < optimum < 9 and gradient == pytest.approx(0, abs=1e-6)
 
 
-def test_update_reward_learns_r_abs_in_its_own_optimizer_group():
-    """PAL's update as the main loop makes it: r_abs, started at 2, comes to Rank's optimum 0 at its own learning rate
-    (at --reward-lr it could move 0.005 an update at most)."""
-    torch.manual_seed(0)
-    agent, agent_mask, expert, expert_mask = fixed_trajectories(n=4, horizon=12)
-    args = rank.Args(absorbing=True)
-    net = rank.RewardNet(14, 0, absorbing=True)
+def absorbing_net(module, r_abs, args, seed=0):
+    """A reward net with r_abs, and its optimizer as the main loop makes it (r_abs in its own group)."""
+    torch.manual_seed(seed)
+    net = module.RewardNet(14, 0, absorbing=True)
     with torch.no_grad():
-        net.absorbing.fill_(2.0)
+        net.absorbing.fill_(r_abs)
     optimizer = torch.optim.Adam([dict(params=list(net.net.parameters())),
-                                  dict(params=[net.absorbing], lr=rank.ABSORBING_LR, weight_decay=0.0)],
+                                  dict(params=[net.absorbing], lr=module.ABSORBING_LR, weight_decay=0.0)],
                                  lr=args.reward_lr, weight_decay=args.reward_weight_decay)
-    for _ in range(6):
-        rank.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 50, 100, args,
-                           torch.zeros_like(expert_mask))
-    assert net.absorbing_reward().item() == pytest.approx(0.0, abs=0.2)
+    return net, optimizer
+
+
+def test_update_reward_counts_the_agents_steps_after_its_end_and_the_experts_after_a_terminal():
+    """Rank's r_abs comes to the optimum of these counts (the agent's ~mask, the expert's terminal padding) at its own
+    learning rate: at --reward-lr it would move 0.005 an update at most."""
+    agent, agent_mask, expert, expert_mask = fixed_trajectories(n=4, horizon=12)
+    expert_mask[:2, 8:] = False
+    n_a, n_e = (~agent_mask).sum().item(), (~expert_mask).sum().item()
+    optimum = 10 * (n_e / expert_mask.numel()) / (n_a / agent_mask.numel() + n_e / expert_mask.numel())
+    args = rank.Args(absorbing=True)
+    net, optimizer = absorbing_net(rank, optimum - 1.5, args)
+    rank.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 300, None, args, ~expert_mask)
+    assert 1 < optimum < 9 and net.absorbing_reward().item() == pytest.approx(optimum, abs=0.2)
+
+
+def test_r_abs_stays_in_the_clamp_and_leaves_its_bound():
+    """Eq. 3 alone has no minimum: r_abs runs to -10 and stops there; with the l2 term (optimum 0) it comes back, which
+    a clamp inside the loss (zero gradient at the bound) would not let it."""
+    agent, agent_mask, expert, expert_mask = fixed_trajectories(n=4, horizon=12)
+    no_end = torch.zeros_like(expert_mask)
+    net, optimizer = absorbing_net(ml, -9.5, ml.Args())
+    ml.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 100, None,
+                     ml.Args(absorbing=True, reward_l2=0.0), no_end)
+    assert net.absorbing_reward().item() == -10.0
+    ml.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 100, None, ml.Args(absorbing=True), no_end)
+    assert net.absorbing_reward().item() > -9.5
+
+
+@pytest.mark.parametrize("module", [ml, rank, ml_rank])
+def test_absorbing_changes_nothing_where_nothing_ends(module):
+    """No agent rollout and no demonstration ends: with --absorbing, PAL's update is bit for bit the one without, and
+    r_abs stays where it was."""
+    agent, _, expert, expert_mask = fixed_trajectories(n=4, horizon=12)
+    agent_mask = torch.ones_like(expert_mask)
+    nets = []
+    for absorbing in (False, True):
+        args = module.Args(absorbing=absorbing)
+        torch.manual_seed(0)
+        net = module.RewardNet(14, 0, absorbing=absorbing)
+        optimizer = torch.optim.Adam(net.parameters(), lr=args.reward_lr, weight_decay=args.reward_weight_decay)
+        torch.manual_seed(1)
+        module.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 20, 3, args,
+                             torch.zeros_like(expert_mask))
+        nets.append(net)
+    off, on = nets
+    assert all(torch.equal(a, b) for a, b in zip(off.net.state_dict().values(), on.net.state_dict().values()))
+    assert on.absorbing_reward().item() == 0.0
