@@ -105,8 +105,7 @@ class Args:
     results_only: bool = False
     """write the results from the runs that have finished, start nothing"""
     readme: Optional[str] = None
-    """also put the results table into this markdown file, between its lines `<!-- grid.py results: PATH -->` (PATH:
-    this grid's results.md, relative to the file) and `<!-- end of grid.py results -->`"""
+    """also write the results table into this markdown file, between its grid.py results markers (docs/grid.md)"""
 
 
 VARIANT_LABELS = {"ml": "ML", "rank": "Rank", "ml_rank": "ML + Rank"}

@@ -918,13 +918,18 @@ ns = module.__dict__
 exec(compile(tree, path, "exec"), ns)
 calls, batches, update_reward, sac_batch = [], [], ns["update_reward"], ns["sac_batch"]
 
-def recording_update(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args):
+def recording_update(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args,
+                     expert_absorbing=None):
     history = torch.cat([sa for sa, _ in ns["agent_history"]])
     # which history row each is
     rows = [next(j for j in range(len(history)) if torch.equal(history[j], row)) for row in agent_sa]
     paired = [torch.equal(expert_sa[i], ns["expert_sa"][j % len(ns["expert_sa"])]) for i, j in enumerate(rows)]
-    calls.append(dict(steps=steps, patience=patience, history=len(history), rows=rows, paired=paired))
-    return update_reward(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args)
+    absorbing = ns["expert_absorbing"]  # each row's expert ends (--absorbing) with it
+    ends = [torch.equal(expert_absorbing[i], absorbing[j % len(absorbing)]) for i, j in enumerate(rows)]
+    calls.append(dict(steps=steps, patience=patience, history=len(history), rows=rows, paired=paired, ends=ends,
+                      any_end=bool(expert_absorbing.any())))
+    return update_reward(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args,
+                         expert_absorbing)
 
 def recording_batch(dataset, buffer, reward_net, batch_size, num_real, penalty_coef):
     batches.append((batch_size, num_real))
@@ -940,7 +945,7 @@ def test_ral_reward_steps_pair_each_history_rollout_with_its_expert(tmp_path, ho
                                                                     world_model_file):
     """RAL's reward update, as the main loop calls it: --reward-steps fixed steps (no early stopping) on N rows drawn
     from every rollout so far (not only the first), each paired with the expert trajectory it started from (history
-    row j with expert j % N); SAC's batches hold int(batch_size * real_ratio) dataset rows."""
+    row j with expert j % N, its absorbing steps too); SAC's batches hold int(batch_size * real_ratio) dataset rows."""
     n_trajs = 5
     out = subprocess.run([sys.executable, "-c", RECORD_REWARD_UPDATES, "rankirl_rank.py", str(tmp_path / "calls.json"),
                           "--env", "hopper",
@@ -950,14 +955,15 @@ def test_ral_reward_steps_pair_each_history_rollout_with_its_expert(tmp_path, ho
                           "--rollout-batch-size", "32", "--rollout-length", "2", "--eval-every", "4", "--eval-episodes",
                           "1",
                           "--num-expert-trajs", str(n_trajs), "--reward-horizon", "30", "--real-ratio", "0.25",
-                          "--no-cuda"],
+                          "--no-cuda", "--absorbing"],
                          cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
     assert out.returncode == 0, out.stderr[-3000:]
     recorded = json.load(open(tmp_path / "calls.json"))
     calls = recorded["calls"]
     assert [c["history"] for c in calls] == [n_trajs, 2 * n_trajs, 3 * n_trajs, 4 * n_trajs]
     assert all(c["steps"] == 5 and c["patience"] is None for c in calls)  # RAL_REWARD_STEPS, fixed
-    assert all(len(c["rows"]) == n_trajs and all(c["paired"]) for c in calls)
+    assert all(len(c["rows"]) == n_trajs and all(c["paired"]) and all(c["ends"]) for c in calls)
+    assert any(c["any_end"] for c in calls)  # some demonstrations end at a terminal within the horizon
     assert max(j for c in calls for j in c["rows"]) >= n_trajs  # later rollouts are drawn too
     assert recorded["batches"] == [[256, 64]]
 
