@@ -542,15 +542,15 @@ class RewardNet(nn.Module):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden_dim), nn.BatchNorm1d(hidden_dim), nn.ReLU(),
                                  nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, 1))
-        # r(s_abs) as a scalar: DAC's indicator input would skew batch norm
+        # r(s_abs), a scalar: an indicator input would skew batch norm
         self.absorbing = nn.Parameter(torch.zeros(1)) if absorbing else None
 
     def forward(self, sa: torch.Tensor) -> torch.Tensor:  # [B, obs_dim + act_dim] -> [B]
         return self.net(sa).squeeze(-1).clamp(-10, 10)
 
-    def absorbing_reward(self) -> torch.Tensor:
-        """r_abs (--absorbing), else 0."""
-        return self.absorbing[0] if self.absorbing is not None else torch.zeros((), device=self.net[0].weight.device)
+    def absorbing_reward(self):
+        """r_abs (--absorbing), else 0.0."""
+        return self.absorbing[0] if self.absorbing is not None else 0.0
 
 
 def with_absorbing(values: torch.Tensor, absorbing_value: torch.Tensor, count: int) -> torch.Tensor:
@@ -612,7 +612,7 @@ def reward_loss(reward_net: RewardNet, inputs: dict, args) -> tuple:
 def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps: int,
                   patience: Optional[int], args, expert_absorbing: Optional[torch.Tensor] = None) -> dict:
     """Alg. 1 line 10: `steps` gradient steps on the reward loss; with a `patience` (PAL), until the loss of a
-    held-out fifth (in eval mode, as the policy sees r) stops falling; with --absorbing, s_abs's steps count."""
+    held-out fifth (in eval mode, as the policy sees r) stops falling; s_abs counts with --absorbing."""
     holdout = torch.zeros_like(agent_mask)  # [N, H]; none: fit on all, take all `steps`
     if patience:
         holdout = torch.rand(agent_mask.shape, device=agent_mask.device) < 0.2
