@@ -21,6 +21,8 @@ import fcntl
 import glob
 import json
 import os
+import platform
+import re
 import shlex
 import shutil
 import signal
@@ -237,6 +239,39 @@ def log_path(out: str, key: str) -> str:
     return os.path.join(out, "logs", f"{key}.log")
 
 
+def machine() -> str:
+    """The hardware a job runs on: CPU model and the CPUs it may use, and the GPUs nvidia-smi lists."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    gpus = ""
+    if shutil.which("nvidia-smi"):
+        query = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
+                               text=True, timeout=30)
+        gpus = ", ".join(query.stdout.split("\n")[:-1]) if query.returncode == 0 else ""
+    return f"{cpu}, {cpus} CPUs" + (f"; {gpus}" if gpus else "")
+
+
+LOG_HEADER = re.compile(r"== grid\.py on \S+?(?: \((.*?)\))?: (starting|resuming)")
+
+
+def job_machines(path: str) -> List[str]:
+    """The machines of a job's last run, from its log's headers since the last start: one per leg ("not recorded"
+    where a header names none)."""
+    legs = []
+    try:
+        with open(path, errors="replace") as f:
+            for match in filter(None, map(LOG_HEADER.match, f)):
+                legs = ([] if match[2] == "starting" else legs) + [match[1] or "not recorded"]
+    except OSError:
+        pass
+    return list(dict.fromkeys(legs))
+
+
 def status_path(out: str, key: str) -> str:
     return os.path.join(out, "status", f"{key}.json")
 
@@ -296,7 +331,8 @@ class GridJob(submitit.helpers.Checkpointable):
             env["OMP_NUM_THREADS"] = str(s.threads)
         os.makedirs(os.path.dirname(log_path(s.out, s.key)), exist_ok=True)
         with open(log_path(s.out, s.key), "a") as log:
-            log.write(f"== grid.py on {socket.gethostname()}: {'resuming ' + resume if resume else 'starting'}: "
+            log.write(f"== grid.py on {socket.gethostname()} ({machine()}): "
+                      f"{'resuming ' + resume if resume else 'starting'}: "
                       f"{shlex.join(command)}\n")
             log.flush()
             # its own session: a Ctrl-C at the terminal reaches grid.py only, which passes one SIGTERM on (a second
@@ -657,7 +693,7 @@ def collect_results(args: Args, out: str) -> dict:
         for dataset in args.datasets:
             source = score_source(args, env, dataset)
             for variant in args.variants:
-                seeds, finals, run_dirs, swings, dips = [], [], [], [], []
+                seeds, finals, run_dirs, swings, dips, machines = [], [], [], [], [], []
                 for seed in args.seeds:
                     key = run_key(env, dataset, variant, seed)
                     state, run_dir = find_run(out, key, args.iterations)
@@ -674,9 +710,10 @@ def collect_results(args: Args, out: str) -> dict:
                     swings.append(swing)
                     dips.append(dip_count)
                     run_dirs.append(os.path.relpath(run_dir, out))
+                    machines.append(" + ".join(job_machines(log_path(out, key))) or "not recorded")
                     curves.append((env, dataset, VARIANT_LABELS[variant], its, scores, seed))
                 cell = dict(env=env, dataset=dataset, variant=variant, score=source[0], seeds=seeds,
-                            final_scores=finals, run_dirs=run_dirs, swings=swings, dips=dips)
+                            final_scores=finals, run_dirs=run_dirs, swings=swings, dips=dips, machines=machines)
                 if finals:
                     iqm, lower, upper = plot_results.iqm_interval(np.array(finals), args.bootstrap_reps,
                                                                   args.bootstrap_seed)
@@ -744,6 +781,15 @@ def update_readme(path: str, out: str, table: List[str]) -> None:
     os.replace(path + ".tmp", path)
 
 
+def machines_line(cells: List[dict]) -> str:
+    """The finished runs' hardware, from their logs, most runs first."""
+    counts = {}
+    for machine in (m for c in cells for m in c["machines"]):
+        counts[machine] = counts.get(machine, 0) + 1
+    listed = "; ".join(f"{m}: {n} run{'s' * (n != 1)}" for m, n in sorted(counts.items(), key=lambda x: -x[1]))
+    return f"Hardware of the finished runs (each job's log): {listed or 'none yet'}."
+
+
 def results_markdown(results: dict, args: Args) -> str:
     """results.md: nothing in it depends on when or how the runs ran (no times, no run directory names), so a grid
     stopped and resumed writes the same file as one that ran straight through."""
@@ -759,7 +805,7 @@ def results_markdown(results: dict, args: Args) -> str:
              "three evaluations. Per cell: mean +- std over seeds (ddof 0), and the interquartile mean (IQM, the 25% "
              f"trimmed mean) with its {boot['confidence']:.0%} stratified bootstrap confidence interval (rliable, "
              f"{boot['reps']} resamples, seed {boot['seed']}; Agarwal et al., NeurIPS 2021).", "",
-             *results_table(results, args), "", "## Per (env, dataset, variant)", "",
+             *results_table(results, args), "", machines_line(cells), "", "## Per (env, dataset, variant)", "",
              "Stability over each run's second half (scripts/plot_results.py's `stability`): `swing`, the mean "
              "absolute change between consecutive evaluations, averaged over seeds; `dips`, evaluations more than "
              f"{plot_results.DIP_POINTS} points below their half's median, per seed.", "",

@@ -8,6 +8,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -210,6 +211,28 @@ def test_results_carry_each_cells_swing_and_dips(grid, tmp_path):
     assert "| hopper | medium-replay | ML | 1, 2 | 46.7, 50.0 | 48.3 +- 1.7 |" in table and "| 15.0 | 1, 0 |" in table
 
 
+def test_results_name_each_runs_hardware_from_its_log(grid, tmp_path):
+    cpu = "Intel(R) Xeon(R) CPU @ 2.00GHz, 2 CPUs"  # parentheses in the name
+    logs = {1: [f"== grid.py on a (AMD EPYC, 2 CPUs): starting: x", "iter 1/3", f"== grid.py on b ({cpu}): starting: x",
+                f"== grid.py on b ({cpu}): resuming /r: python x (y): starting"],  # restarted: the last start counts
+            2: ["== grid.py on a: starting: x", "== grid.py on c (AMD EPYC, 2 CPUs): resuming /r: x"],  # an old header
+            3: ["== grid.py on a (AMD EPYC, 2 CPUs): starting: x"]}
+    (tmp_path / "logs").mkdir()
+    for seed, lines in logs.items():
+        key = f"hopper-medium-replay__rankirl_ml__{seed}"
+        fake_run(tmp_path, key, seed, 3, False)
+        (tmp_path / "logs" / f"{key}.log").write_text("\n".join(lines) + "\n")
+    assert grid.job_machines(str(tmp_path / "logs" / "none.log")) == []
+    args = grid.Args(envs=["hopper"], datasets=["medium-replay"], variants=["ml"], seeds=[1, 2, 3], iterations=3,
+                     score="d4rl", output_dir=str(tmp_path))
+    results = grid.collect_results(args, str(tmp_path))
+    assert results["cells"][0]["machines"] == [cpu, "not recorded + AMD EPYC, 2 CPUs", "AMD EPYC, 2 CPUs"]
+    assert (f"Hardware of the finished runs (each job's log): {cpu}: 1 run; not recorded + AMD EPYC, 2 CPUs: 1 run; "
+            "AMD EPYC, 2 CPUs: 1 run.") in grid.results_markdown(results, args)
+    machine = grid.machine()
+    assert re.fullmatch(r".+, [0-9]+ CPUs(; .+)?", machine) and "\n" not in machine
+
+
 
 def test_readme_gets_the_results_table_between_its_markers(grid, tmp_path):
     out = tmp_path / "grid"
@@ -248,7 +271,8 @@ def test_local_grid_runs_world_model_first_then_the_runs_and_writes_the_results(
     assert "saved" in world_model_log and "no world model at" not in result.stdout
     for key in KEYS:
         log = (out / "logs" / f"{key}.log").read_text()
-        assert "starting" in log and log.strip().splitlines()[-1].startswith("final normalized score")
+        assert log.startswith(f"== grid.py on {socket.gethostname()} ({grid.machine()}): starting: ")
+        assert log.strip().splitlines()[-1].startswith("final normalized score")
         assert "training one with world_model.py" not in log  # never trains its own world model
         assert json.loads((out / "status" / f"{key}.json").read_text())["state"] == "done"
     assert "world models: 1 done | runs: 4 done, 0 failed (of 4)" in result.stdout  # the progress view
@@ -266,6 +290,7 @@ def test_local_grid_runs_world_model_first_then_the_runs_and_writes_the_results(
     assert (f"| hopper, medium-replay | {ml['mean']:.1f} +- {ml['std']:.1f}; IQM {ml['iqm']:.1f} "
             f"[{ml['iqm_ci'][0]:.1f}, {ml['iqm_ci'][1]:.1f}] (2 seeds) |") in md
     assert "| env, world-model data | ML | Rank |" in md and "stratified bootstrap" in md
+    assert f"Hardware of the finished runs (each job's log): {grid.machine()}: 4 runs." in md
     for figure in ("results_iqm.png", "learning_curves.png"):
         assert (out / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
