@@ -111,6 +111,8 @@ class Args:
     """gradient steps per reward update: pal's cap; ral's count"""
     reward_patience: int = 3
     """pal: stop after this many steps without a lower held-out loss; 0: no holdout, all steps"""
+    reward_tau: float = 1.0
+    """SAC's reward: a Polyak average of the reward net, moved this share to it per update; 1: the net"""
     absorbing: bool = False
     """DAC's absorbing state s_abs after real ends, of learned reward r_abs (off: 0)"""
     rank_k: float = 10.0
@@ -177,6 +179,7 @@ def resolve(args: Args) -> Args:
     graphs, cuda = args.cuda_graph_updates, args.cuda and torch.cuda.is_available()
     errors += [error for failed, error in [
         (args.reward_patience < 0, f"{flag['reward_patience']}: must be at least 0 (0: no early stopping)"),
+        (not 0 < args.reward_tau <= 1, f"{flag['reward_tau']}: must be in (0, 1] (1: SAC reads the reward net)"),
         (graphs < 0 or (graphs > 0 and not cuda),
          f"{flag['cuda_graph_updates']}: needs a CUDA device and a count >= 1 (0: eager)"),
         (graphs > 0 and args.policy_steps % graphs, f"{flag['cuda_graph_updates']} must divide {flag['policy_steps']}"),
@@ -553,6 +556,22 @@ class RewardNet(nn.Module):
         return self.absorbing[0] if self.absorbing is not None else 0.0
 
 
+def make_reward(obs_dim: int, act_dim: int, args: Args, device) -> tuple:
+    """The reward net, its Adam (r_abs's own group), and SAC's reward net (a copy under --reward-tau)."""
+    reward_net = RewardNet(obs_dim, act_dim, absorbing=args.absorbing).to(device).eval()
+    groups = [dict(params=list(reward_net.net.parameters()))] + (
+        [dict(params=[reward_net.absorbing], lr=ABSORBING_LR, weight_decay=0.0)] if args.absorbing else [])
+    optimizer = torch.optim.Adam(groups, lr=args.reward_lr, weight_decay=args.reward_weight_decay, fused=True)
+    return reward_net, optimizer, copy.deepcopy(reward_net) if args.reward_tau < 1 else reward_net
+
+
+def move_average(average: nn.Module, net: nn.Module, tau: float) -> None:
+    if average is not net:
+        for a, x in zip(average.state_dict().values(), net.state_dict().values()):
+            if a.is_floating_point():  # not BN's step count
+                a.lerp_(x, tau)
+
+
 def with_absorbing(values: torch.Tensor, absorbing_value: torch.Tensor, count: int) -> torch.Tensor:
     """Mean of `values` with `count` more rows of `absorbing_value` (s_abs's steps)."""
     return values.mean() if not count else (values.sum() + count * absorbing_value) / (len(values) + count)
@@ -683,7 +702,7 @@ def write_csv(path: str, rows: list) -> None:
 # what a resumed run shares with the original (--iterations may grow)
 RUN_IDENTITY = ("env", "dataset", "dataset_path", "expert_dataset_path", "num_expert_trajs", "seed", "leader",
                 "world_model_path", "rollout_batch_size", "rollout_length", "model_retain_iterations", "reward_horizon",
-                "absorbing")
+                "absorbing", "reward_tau")
 
 
 def load_checkpoint(path: str, args: Args) -> dict:
@@ -822,15 +841,13 @@ if __name__ == "__main__":
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr, fused=True, capturable=graphs)
     q_optimizer = torch.optim.Adam(qf.parameters(), lr=args.q_lr, fused=True, capturable=graphs)
     alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True, capturable=graphs)
-    reward_net = RewardNet(obs_dim, act_dim, absorbing=args.absorbing).to(device).eval()
-    groups = [dict(params=list(reward_net.net.parameters()))] + (
-        [dict(params=[reward_net.absorbing], lr=ABSORBING_LR, weight_decay=0.0)] if args.absorbing else [])
-    reward_optimizer = torch.optim.Adam(groups, lr=args.reward_lr, weight_decay=args.reward_weight_decay, fused=True)
+    reward_net, reward_optimizer, sac_reward = make_reward(obs_dim, act_dim, args, device)
     buffer = ModelBuffer(args.model_retain_iterations * args.rollout_batch_size * args.rollout_length, obs_dim,
                          act_dim, device)
     num_real = int(args.batch_size * args.real_ratio)
     expert_states, num_expert_starts = expert_obs[expert_mask], int(args.rollout_batch_size * args.expert_start_ratio)
     networks = dict(actor=actor, qf=qf, qf_target=qf_target, reward_net=reward_net)
+    networks |= dict(sac_reward=sac_reward) if sac_reward is not reward_net else {}
     modules = dict(**networks, actor_optimizer=actor_optimizer, q_optimizer=q_optimizer,
                    alpha_optimizer=alpha_optimizer, reward_optimizer=reward_optimizer)
     agent_history = []  # RAL's reward learns from every agent rollout so far
@@ -845,7 +862,7 @@ if __name__ == "__main__":
     def policy_updates(num_updates: int) -> dict:
         """SAC updates, each on a fresh batch. -> the last one's losses"""
         for _ in range(num_updates):
-            batch = sac_batch(dataset, buffer, reward_net, args.batch_size, num_real, args.penalty_coef)
+            batch = sac_batch(dataset, buffer, sac_reward, args.batch_size, num_real, args.penalty_coef)
             info = sac_update(batch, actor, qf, qf_target, log_alpha, actor_optimizer, q_optimizer, alpha_optimizer,
                               args, target_entropy)
         return info
@@ -854,7 +871,7 @@ if __name__ == "__main__":
 
     for iteration in range(first_iteration, args.iterations + 1):
         iteration_start = time.time()
-        # Alg. 1 lines 5-6, 10: tau_A from the expert's starts, and the reward step, which answers the newest policy
+        # Alg. 1 lines 5-6, 10: tau_A from the expert's starts; the reward step answers the newest policy
         if (iteration - 1) % args.reward_every == 0:
             agent = rollout(actor, model, expert_obs[:, 0], args.reward_horizon, done_fn, args.penalty,
                             args.bf16_rollouts)
@@ -870,6 +887,7 @@ if __name__ == "__main__":
                 reward_info = update_reward(reward_net, reward_optimizer, history_sa[agent_rows],
                                             history_mask[agent_rows], expert_sa[expert_rows], expert_mask[expert_rows],
                                             args.reward_steps, None, args, expert_absorbing[expert_rows])
+            move_average(sac_reward, reward_net, args.reward_tau)
         reward_time = device_time(device) - iteration_start
 
         # model rollouts, the data of Alg. 1 lines 8-9 (MOPO)

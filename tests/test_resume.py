@@ -69,18 +69,26 @@ def test_stopped_and_resumed_run_equals_the_unbroken_run(data_flags, unbroken, t
     assert len(unbroken) == 4 and float(unbroken[-1]["eval_return"]) != float(unbroken[0]["eval_return"])
 
 
-@pytest.mark.parametrize("script", ["rankirl_ml.py", "rankirl_ml_rank.py"])
-def test_pal_runs_of_the_other_scripts_resume_exactly(data_flags, tmp_path, script):
-    """The default leader (PAL: early stopping draws a held-out fifth each update) and the other two scripts."""
-    out = run(script, *data_flags, "--iterations", "3", "--output-dir", str(tmp_path / "unbroken"))
+@pytest.mark.parametrize("script, flags", [("rankirl_ml.py", []), ("rankirl_ml_rank.py", []),
+                                           ("rankirl_rank.py", ["--reward-tau", "0.5"])])
+def test_pal_runs_of_the_other_scripts_resume_exactly(data_flags, tmp_path, script, flags):
+    """The default leader (PAL: early stopping draws a held-out fifth each update) and the other two scripts; and
+    SAC's averaged reward (--reward-tau), which the checkpoint holds beside the reward net."""
+    out = run(script, *data_flags, *flags, "--iterations", "3", "--output-dir", str(tmp_path / "unbroken"))
     assert out.returncode == 0, out.stderr[-2000:]
     unbroken = rows_without_timing(only_run_dir(tmp_path / "unbroken"))
-    out = run(script, *data_flags, "--iterations", "1", "--output-dir", str(tmp_path / "resumed"))
+    out = run(script, *data_flags, *flags, "--iterations", "1", "--output-dir", str(tmp_path / "resumed"))
     assert out.returncode == 0, out.stderr[-2000:]
     run_dir = only_run_dir(tmp_path / "resumed")
-    out = run(script, *data_flags, "--iterations", "3", "--output-dir", str(tmp_path / "resumed"), "--resume", run_dir)
+    assert ("sac_reward" in torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)) == bool(flags)
+    out = run(script, *data_flags, *flags, "--iterations", "3", "--output-dir", str(tmp_path / "resumed"),
+              "--resume", run_dir)
     assert out.returncode == 0 and "resumed" in out.stdout, out.stderr[-2000:]
     assert rows_without_timing(run_dir) == unbroken and len(unbroken) == 3
+    if flags:  # the original run's average: resumed with another, it stops
+        out = run(script, *data_flags, "--iterations", "4", "--output-dir", str(tmp_path / "resumed"), "--resume",
+                  run_dir)
+        assert out.returncode != 0 and "was run with --reward-tau 0.5, not 1.0" in out.stderr + out.stdout
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])

@@ -987,3 +987,55 @@ def test_task_defaults_resolve_per_env_and_dataset(tmp_path, env, dataset, leade
         saved = json.load(f)
     assert (saved["rollout_length"], saved["penalty_coef"], saved["penalty"], saved["reward_steps"],
             saved["eval_env_id"]) == expected
+
+
+RECORD_SAC_REWARDS = RECORD_REWARD_UPDATES.split("calls, batches,")[0] + """
+update_reward, sac_batch, states, labels = ns["update_reward"], ns["sac_batch"], [], []
+
+def recording_update(net, *rest, **kw):
+    if not states:  # the initial reward net
+        states.append({k: v.clone() for k, v in net.state_dict().items()})
+    info = update_reward(net, *rest, **kw)
+    states.append({k: v.clone() for k, v in net.state_dict().items()})  # the reward net after each update
+    return info
+
+def recording_batch(dataset, buffer, reward_net, *rest):
+    if not labels or labels[-1][0] != len(states):  # the first SAC batch after each update
+        labels.append((len(states), reward_net is ns["reward_net"],
+                       {k: v.clone() for k, v in reward_net.state_dict().items()}))
+    return sac_batch(dataset, buffer, reward_net, *rest)
+
+ns["update_reward"], ns["sac_batch"] = recording_update, recording_batch
+exec(compile(ast.Module(body=main.body, type_ignores=[]), path, "exec"), ns)
+torch.save(dict(states=states, labels=labels), out)
+"""
+
+
+@pytest.mark.parametrize("tau", [1.0, 0.25])
+def test_sac_labels_with_a_polyak_average_of_the_reward_net(tmp_path, hopper_file, hopper_expert_file,
+                                                            world_model_file, tau):
+    """--reward-tau: SAC's batches are labelled by a copy of the reward net moved tau of the way to it after each
+    update (batch norm's running statistics too, never its step count); at 1, by the reward net itself."""
+    out = subprocess.run([sys.executable, "-c", RECORD_SAC_REWARDS, "rankirl_ml_rank.py", str(tmp_path / "rec.pt"),
+                          "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
+                          "--world-model-path", world_model_file, "--output-dir", str(tmp_path), "--iterations", "3",
+                          "--policy-steps", "2", "--rollout-batch-size", "32", "--rollout-length", "2",
+                          "--eval-every", "3", "--eval-episodes", "1", "--num-expert-trajs", "3", "--reward-horizon",
+                          "20", "--no-cuda", "--reward-tau", str(tau)], cwd=ROOT, capture_output=True, text=True,
+                         timeout=300, env=ONE_THREAD)
+    assert out.returncode == 0, out.stderr[-3000:]
+    recorded = torch.load(tmp_path / "rec.pt", weights_only=False)
+    states, labels = recorded["states"], recorded["labels"]
+    assert [n for n, _, _ in labels] == [2, 3, 4] and len(states) == 4  # the initial net, then each update's
+    if tau == 1:
+        assert all(is_net for _, is_net, _ in labels)
+        return
+    average = states[0]  # the copy starts as the initial net
+    for (_, is_net, label), state in zip(labels, states[1:]):
+        assert not is_net
+        average = {k: v + tau * (state[k] - v) if v.is_floating_point() else v for k, v in average.items()}
+        for k, v in label.items():
+            torch.testing.assert_close(v, average[k], rtol=1e-5, atol=1e-5)
+        assert label["net.1.num_batches_tracked"] == 0  # the copy is never trained
+        assert not torch.allclose(label["net.0.weight"], state["net.0.weight"])  # it lags the net
+    assert labels[-1][2]["net.1.running_mean"].abs().sum() > 0  # batch norm's statistics are averaged in
