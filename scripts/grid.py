@@ -16,6 +16,7 @@ SLURM jobs that are still queued or running alone, and says what it does. A run 
 reaches --iterations (the variants always evaluate their last iteration).
 """
 
+import collections
 import csv
 import fcntl
 import glob
@@ -249,10 +250,12 @@ def machine() -> str:
         pass
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     gpus = ""
-    if shutil.which("nvidia-smi"):
+    try:  # a record, never a reason for the job to fail
         query = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
                                text=True, timeout=30)
-        gpus = ", ".join(query.stdout.split("\n")[:-1]) if query.returncode == 0 else ""
+        gpus = ", ".join(query.stdout.splitlines()) if query.returncode == 0 else ""
+    except (OSError, subprocess.TimeoutExpired):  # no nvidia-smi, or it hangs
+        pass
     return f"{cpu}, {cpus} CPUs" + (f"; {gpus}" if gpus else "")
 
 
@@ -783,10 +786,8 @@ def update_readme(path: str, out: str, table: List[str]) -> None:
 
 def machines_line(cells: List[dict]) -> str:
     """The finished runs' hardware, from their logs, most runs first."""
-    counts = {}
-    for machine in (m for c in cells for m in c["machines"]):
-        counts[machine] = counts.get(machine, 0) + 1
-    listed = "; ".join(f"{m}: {n} run{'s' * (n != 1)}" for m, n in sorted(counts.items(), key=lambda x: -x[1]))
+    counts = collections.Counter(m for c in cells for m in c["machines"])
+    listed = "; ".join(f"{m}: {n} run{'s' * (n != 1)}" for m, n in counts.most_common())
     return f"Hardware of the finished runs (each job's log): {listed or 'none yet'}."
 
 

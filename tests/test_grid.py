@@ -213,7 +213,7 @@ def test_results_carry_each_cells_swing_and_dips(grid, tmp_path):
 
 def test_results_name_each_runs_hardware_from_its_log(grid, tmp_path):
     cpu = "Intel(R) Xeon(R) CPU @ 2.00GHz, 2 CPUs"  # parentheses in the name
-    logs = {1: [f"== grid.py on a (AMD EPYC, 2 CPUs): starting: x", "iter 1/3", f"== grid.py on b ({cpu}): starting: x",
+    logs = {1: ["== grid.py on a (AMD EPYC, 2 CPUs): starting: x", "iter 1/3", f"== grid.py on b ({cpu}): starting: x",
                 f"== grid.py on b ({cpu}): resuming /r: python x (y): starting"],  # restarted: the last start counts
             2: ["== grid.py on a: starting: x", "== grid.py on c (AMD EPYC, 2 CPUs): resuming /r: x"],  # an old header
             3: ["== grid.py on a (AMD EPYC, 2 CPUs): starting: x"]}
