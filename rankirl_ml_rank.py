@@ -774,8 +774,9 @@ def train_world_model(args: Args, path: str, dataset_path: str) -> None:
                "--save-path", path, "--output-dir", args.output_dir, "--cuda" if args.cuda else "--no-cuda"]
     command += ["--dataset-path", dataset_path] if args.dataset_path else []
     command += ["--max-epochs", str(args.world_model_max_epochs)] if args.world_model_max_epochs else []
-    if subprocess.run(command).returncode != 0:
-        raise SystemExit(f"error: world_model.py failed, so there is no world model at {path}")
+    if subprocess.run(command).returncode != 0 or not os.path.isfile(path):
+        raise SystemExit(f"error: world_model.py failed or stopped, so there is no world model at {path} yet "
+                         "(rerun: a stopped training resumes)")
 
 
 def device_time(device) -> float:

@@ -10,10 +10,12 @@ The variants (rankirl_*.py) copy its data loading and `GaussianEnsemble`, and ru
 
 import os
 import random
+import signal
+import sys
 import time
 import urllib.request
 from dataclasses import asdict, dataclass
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Literal, Optional, Sequence
 
 import gymnasium as gym
 import h5py
@@ -62,6 +64,8 @@ class Args:
     """no early stop before this epoch; the first plateau before it lowers the learning rate once"""
     lr_drop: float = 0.3
     """factor of that one learning-rate drop"""
+    checkpoint_every: int = 10
+    """save the training state every this many epochs and on SIGINT / SIGTERM; the same command resumes it"""
     input_clip: float = 10.0
     """standardized inputs are clipped to +-this, so far-off states do not blow up the members"""
     # run
@@ -100,6 +104,8 @@ def resolve(args: Args) -> Args:
         raise SystemExit(f"error: --num-elites {args.num_elites} is more than --num-members {args.num_members}")
     if args.max_epochs is not None and args.min_epochs > args.max_epochs:
         args.min_epochs = args.max_epochs  # a cap given by hand wins over the task's minimum
+    if args.checkpoint_every < 1:
+        raise SystemExit(f"error: --checkpoint-every {args.checkpoint_every}: give a number of epochs >= 1")
     return args
 
 
@@ -230,10 +236,42 @@ def holdout_mse(model: GaussianEnsemble, obs, act, delta, chunk: int = 16384) ->
     return torch.stack(errors).sum(0) / len(obs)
 
 
+# flags that may change between a stop and its resume: where things are, and how long to go on
+RESUMABLE_FLAGS = ("data_dir", "dataset_path", "output_dir", "save_path", "cuda", "checkpoint_every", "max_epochs")
+
+
+def training_state_path(save_path: str) -> str:
+    return os.path.splitext(save_path)[0] + ".training.pt"
+
+
+def training_flags(args: Args) -> dict:
+    """The flags a resumed fit must share with the stopped one."""
+    return {k: v for k, v in asdict(args).items() if k not in RESUMABLE_FLAGS}
+
+
+def load_training_state(path: str, args: Args, num_transitions: int, device) -> Optional[dict]:
+    """The state a stopped fit saved, checked against this run's flags and data; None if there is none."""
+    if not os.path.isfile(path):
+        return None
+    state = torch.load(path, map_location="cpu", weights_only=True)  # the RNG state must stay on the CPU
+    changed = [f"--{k.replace('_', '-')} {state['flags'].get(k)} -> {v}" for k, v in training_flags(args).items()
+               if state["flags"].get(k) != v]
+    if state["num_transitions"] != num_transitions:
+        changed.append(f"{state['num_transitions']} -> {num_transitions} transitions")
+    if changed:
+        raise SystemExit(f"error: {path}: a stopped training with other settings ({', '.join(changed)}); "
+                         "rerun it with those, or delete the file to start over")
+    return state
+
+
 def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device,
-                    writer: Optional[SummaryWriter] = None) -> dict:
+                    writer: Optional[SummaryWriter] = None, state_path: Optional[str] = None,
+                    stop: Sequence = ()) -> Optional[dict]:
     """Train until no member improves its holdout MSE by 1% for `patience` epochs (not before `min_epochs`: the first
-    such plateau before it lowers the learning rate once, as Offline ML-IRL); keep each member's best weights."""
+    such plateau before it lowers the learning rate once, as Offline ML-IRL); keep each member's best weights.
+    With `state_path`, resume the state saved there and save it every `checkpoint_every` epochs; a non-empty `stop`
+    (a signal came) saves it after this epoch and returns None."""
+    device = torch.device(device)
     obs = torch.as_tensor(data["observations"], device=device)
     act = torch.as_tensor(data["actions"], device=device)
     delta = torch.as_tensor(data["next_observations"], device=device) - obs
@@ -258,9 +296,21 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device,
     bootstrap = train[torch.randint(len(train), (num_members, len(train)), device=device)]  # [E, N_train] row indices
     best_mse = holdout_mse(model, obs[holdout], act[holdout], delta[holdout])
     best_weights = [p.detach().clone() for p in member_params]
-    epochs_since_improvement, epoch, history, lr_dropped = 0, 0, [], False
+    epochs_since_improvement, epoch, history, lr_dropped, elapsed = 0, 0, [], False, 0.0
+    # the split and the resamples above are drawn again from the seed; the state holds what the epochs changed
+    state = load_training_state(state_path, args, n, device) if state_path else None
+    if state is not None:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        best_mse, best_weights = state["best_mse"].to(device), [w.to(device) for w in state["best_weights"]]
+        epochs_since_improvement, epoch, history, lr_dropped, elapsed = (
+            state[k] for k in ("epochs_since_improvement", "epoch", "history", "lr_dropped", "elapsed"))
+        torch.set_rng_state(state["rng"])
+        if device.type == "cuda" and state["cuda_rng"] is not None:
+            torch.cuda.set_rng_state(state["cuda_rng"], device)
+        print(f"{state_path}: resuming from epoch {epoch}", flush=True)
     min_epochs = args.min_epochs or 0
-    start = time.time()
+    start = time.time() - elapsed
     while args.max_epochs is None or epoch < args.max_epochs:
         epoch += 1
         order = bootstrap.gather(1, torch.argsort(torch.rand(num_members, len(train), device=device), dim=1))
@@ -307,6 +357,16 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device,
                 lr_dropped, epochs_since_improvement = True, 0
                 print(f"epoch {epoch}: no gain for {args.patience} epochs before --min-epochs {min_epochs}: "
                       f"learning rate x{args.lr_drop}", flush=True)
+        if state_path and (stop or epoch % args.checkpoint_every == 0):
+            cuda_rng = torch.cuda.get_rng_state(device) if device.type == "cuda" else None
+            state = dict(model=model.state_dict(), optimizer=optimizer.state_dict(), best_mse=best_mse,
+                         best_weights=best_weights, epochs_since_improvement=epochs_since_improvement, epoch=epoch,
+                         history=history, lr_dropped=lr_dropped, elapsed=time.time() - start,
+                         rng=torch.get_rng_state(), cuda_rng=cuda_rng, num_transitions=n, flags=training_flags(args))
+            torch.save(state, state_path + ".tmp")
+            os.replace(state_path + ".tmp", state_path)
+        if stop:
+            return None
     with torch.no_grad():
         for p, best in zip(member_params, best_weights):
             p.copy_(best)
@@ -323,6 +383,20 @@ def save_world_model(path: str, model: GaussianEnsemble, **info) -> None:
     checkpoint = dict(state_dict=model.state_dict(), **info)
     torch.save(checkpoint, path + ".tmp")
     os.replace(path + ".tmp", path)
+
+
+def stop_on_signals() -> list:
+    """SIGINT / SIGTERM: finish the epoch, save the training state, exit; a second one kills. -> the signals"""
+    requests = []
+
+    def request_stop(signum, frame):
+        requests.append(signal.Signals(signum).name)
+        signal.signal(signum, signal.SIG_DFL)
+        print(f"{requests[-1]}: stopping after this epoch (send it again to kill at once)", flush=True)
+
+    signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
+    return requests
 
 
 def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device) -> GaussianEnsemble:
@@ -368,12 +442,20 @@ if __name__ == "__main__":
                   hidden_dim=args.hidden_dim, num_layers=args.num_layers, input_clip=args.input_clip)
     model = GaussianEnsemble(**config).to(device)
     start = time.time()
-    result = fit_world_model(model, data, args, device, writer)
+    state_path = training_state_path(save_path)
+    os.makedirs(os.path.dirname(os.path.abspath(save_path)), exist_ok=True)
+    result = fit_world_model(model, data, args, device, writer, state_path, stop_on_signals())
+    if result is None:
+        writer.close()
+        print(f"stopped; training state saved in {state_path}: the same command resumes it", flush=True)
+        sys.exit(0)
     elite_mse = [result["holdout_mse"][i] for i in model.elites.tolist()]
     save_world_model(save_path, model, config=config, env=args.env, env_id=env_id, dataset=args.dataset,
                      dataset_path=os.path.abspath(dataset_path), elites=model.elites.tolist(),
                      holdout_mse=result["holdout_mse"], holdout_target_variance=result["holdout_target_variance"],
                      epochs=result["epochs"], args=flags)
+    if os.path.exists(state_path):  # finished: nothing left to resume
+        os.remove(state_path)
     writer.close()
     print(f"trained {result['epochs']} epochs in {(time.time() - start) / 60:.1f} min; elites {model.elites.tolist()} "
           f"holdout mse {np.mean(elite_mse):.5f} ({', '.join(f'{m:.5f}' for m in elite_mse)}), "

@@ -350,6 +350,9 @@ class GridJob(submitit.helpers.Checkpointable):
         if s.kind == "world_model":
             if code == 0 and os.path.isfile(s.world_model_path):
                 return self.status("done", returncode=code, message=f"trained {s.world_model_path}")
+            if code == 0 or self.stop_sent or self.sigterm_seen:  # world_model.py saves its training on a signal
+                return self.status("stopped", returncode=code,
+                                   message="stopped by a signal; rerun the grid to resume its training")
         else:
             state, run_dir = find_run(s.out, s.key, s.iterations)
             if state == "finished":
@@ -357,8 +360,6 @@ class GridJob(submitit.helpers.Checkpointable):
             if code == 0 or self.stop_sent or self.sigterm_seen:  # a variant stopped by a signal checkpoints, exits 0
                 return self.status("stopped", returncode=code, run_dir=run_dir,
                                    message="stopped by a signal before its last iteration; rerun the grid to resume")
-        if self.stop_sent or self.sigterm_seen:
-            return self.status("stopped", returncode=code, message="stopped by a signal; rerun the grid to start again")
         return self.status("failed", returncode=code,
                            message=f"exit code {code}: {last_error(log_path(s.out, s.key))}")
 

@@ -345,6 +345,30 @@ def test_local_grid_stopped_halfway_resumes_to_the_same_results(unbroken, data, 
     assert final_scores(tmp_path) == final_scores(reference)
 
 
+def test_a_world_model_stopped_halfway_resumes_its_training(data, tmp_path):
+    flags = ["--world-model-flags", "--max-epochs 4 --patience 50 --num-members 3 --num-elites 2 --no-cuda"]
+    process = subprocess.Popen(grid_command(tmp_path, data, *flags), cwd=ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, env=ONE_THREAD)
+    log = tmp_path / "logs" / "world_model__hopper-medium-replay.log"
+    wait_for_line(log, "epoch 1:", process=process)
+    process.send_signal(signal.SIGTERM)
+    stdout, stderr = process.communicate(timeout=300)
+    assert process.returncode == 1, (stdout[-3000:], stderr[-3000:])
+    stopped = [line for line in stdout.splitlines() if line.startswith("stopped: ")]
+    assert stopped[0].startswith("stopped: 5 jobs (world model hopper-medium-replay, hopper-medium-replay ML seed 1")
+    status = json.loads((tmp_path / "status" / "world_model__hopper-medium-replay.json").read_text())
+    assert status["state"] == "stopped" and status["message"].endswith("rerun the grid to resume its training")
+    assert os.listdir(tmp_path / "world_models") == ["hopper-medium-replay.training.pt"]
+    assert not any(d.startswith("hopper-medium-replay__") for d in os.listdir(tmp_path))  # no run started
+
+    result = run_grid(tmp_path, data, *flags, "--variants", "ml", "--seeds", "1")
+    assert result.returncode == 0, (result.stdout[-3000:], result.stderr[-3000:])
+    assert "hopper-medium-replay.training.pt: resuming from epoch" in log.read_text()
+    assert "trained 4 epochs" in log.read_text()
+    assert os.listdir(tmp_path / "world_models") == ["hopper-medium-replay.pt"]
+    assert (tmp_path / "results.md").exists()
+
+
 def test_a_failing_run_is_reported_with_its_log_and_the_others_finish(unbroken, data, tmp_path):
     reference, _ = unbroken
     (tmp_path / "world_models").mkdir()

@@ -452,3 +452,83 @@ def test_min_epochs_hold_off_the_stop_and_lower_the_learning_rate_once(monkeypat
 def test_per_task_world_model_defaults(flags, expected):
     args = wm.resolve(wm.Args(**flags))
     assert (args.num_members, args.min_epochs) == expected
+
+
+# ---- a stopped training resumes ----
+class StopAt:
+    """A tensorboard writer stand-in that, in epoch `epoch`, requests a stop (as a signal would) or crashes."""
+
+    def __init__(self, epoch, stop, crash=False):
+        self.epoch, self.stop, self.crash = epoch, stop, crash
+
+    def add_scalar(self, name, value, epoch):
+        if epoch == self.epoch and self.crash:
+            raise KeyboardInterrupt  # the process dies here, after the epoch's training, before any save
+        if epoch == self.epoch:
+            self.stop.append("SIGTERM")
+
+
+def small_fit(data, state_path, args, stop=(), writer=None):
+    torch.manual_seed(0)
+    model = wm.GaussianEnsemble(11, 3, num_members=3, num_elites=2, hidden_dim=32)
+    return model, wm.fit_world_model(model, data, args, "cpu", writer, state_path, stop)
+
+
+@pytest.mark.parametrize("crash", [False, True])
+def test_a_stopped_or_crashed_fit_resumes_to_the_same_weights(tmp_path, hopper_file, crash):
+    data, state_path = first_rows(hopper_file, 1500), str(tmp_path / "hopper.training.pt")
+    args = fit_args(max_epochs=7, patience=50, checkpoint_every=2)
+    whole, whole_result = small_fit(data, None, args)
+
+    stop = []
+    if crash:  # dies in epoch 5: the state saved after epoch 4 is the last
+        with pytest.raises(KeyboardInterrupt):
+            small_fit(data, state_path, args, stop, StopAt(5, stop, crash=True))
+    else:  # a signal in epoch 3: the state is saved after it
+        assert small_fit(data, state_path, args, stop, StopAt(3, stop))[1] is None
+    assert torch.load(state_path, weights_only=True)["epoch"] == (4 if crash else 3)
+
+    resumed, result = small_fit(data, state_path, args)
+    assert result["epochs"] == whole_result["epochs"] == 7
+    assert result["train_nll"] == whole_result["train_nll"] and result["holdout_mse"] == whole_result["holdout_mse"]
+    for k, v in whole.state_dict().items():
+        assert torch.equal(resumed.state_dict()[k], v), k
+
+    with pytest.raises(SystemExit) as e:  # another setting would not continue the same training
+        small_fit(data, state_path, fit_args(max_epochs=7, patience=50, learning_rate=2e-3))
+    one_line_error(e, state_path, "--learning-rate 0.001 -> 0.002", "delete the file")
+
+
+def test_cli_stops_on_sigterm_and_the_same_command_resumes(tmp_path, hopper_file):
+    def command(save):
+        return [sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path",
+                str(save), "--max-epochs", "6", "--patience", "50", "--no-cuda", "--output-dir", str(tmp_path / "runs")]
+
+    whole = subprocess.run(command(tmp_path / "whole.pt"), cwd=ROOT, capture_output=True, text=True, timeout=300,
+                           env=ONE_THREAD)
+    assert whole.returncode == 0, whole.stderr
+    save = tmp_path / "wm" / "hopper.pt"
+    run = subprocess.Popen(command(save), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                           env=ONE_THREAD)
+    for line in run.stdout:
+        if line.startswith("epoch 1:"):
+            run.send_signal(subprocess.signal.SIGTERM)
+            break
+    out = run.stdout.read()
+    assert run.wait(timeout=300) == 0, out
+    assert "SIGTERM: stopping after this epoch" in out and "the same command resumes it" in out
+    assert sorted(os.listdir(tmp_path / "wm")) == ["hopper.training.pt"]  # no model file as if finished
+
+    resumed = subprocess.run(command(save), cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "hopper.training.pt: resuming from epoch" in resumed.stdout
+    assert sorted(os.listdir(tmp_path / "wm")) == ["hopper.pt"]  # the state is gone once the model is saved
+    a, b = (torch.load(p, weights_only=True)["state_dict"] for p in (tmp_path / "whole.pt", save))
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_checkpoint_every_must_be_positive():
+    with pytest.raises(SystemExit) as e:
+        wm.resolve(wm.Args(checkpoint_every=0))
+    one_line_error(e, "--checkpoint-every 0")
