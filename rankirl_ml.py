@@ -154,7 +154,8 @@ TASK_DEFAULTS = {
 }
 TASK_DEFAULTS |= {(env, "expert"): TASK_DEFAULTS[(env, "medium-expert")] for env, _ in list(TASK_DEFAULTS)}
 TASK_DEFAULTS |= {(env, "random"): TASK_DEFAULTS[(env, "medium-replay")] for env, _ in list(TASK_DEFAULTS)}
-RAL_REWARD_STEPS = 5  # a leader's few, fixed steps; PAL's cap is the loss's PAL_REWARD_STEPS
+PAL_REWARD_STEPS = 10  # PAL's cap, stopping early: more moved the reward too far (ML: to the clamp; ranking: dips)
+RAL_REWARD_STEPS = 5  # a leader's few, fixed steps
 ABSORBING_LR = 1e-2  # Adam moves a lone scalar by about lr a step; untuned
 
 
@@ -576,10 +577,6 @@ def with_absorbing(values: torch.Tensor, absorbing_value: torch.Tensor, count: i
 
 
 # ---- reward loss: maximum likelihood (eq. 3) ----
-# linear in r, no minimum: PAL takes a few fixed steps (50 drove both rewards to the +-10 clamp on HalfCheetah)
-PAL_REWARD_STEPS = 10
-
-
 def reward_inputs(agent_sa, agent_mask, expert_sa, expert_mask, args) -> dict:
     """The loss's inputs: sa [N, H, d], mask [N, H] -> the agent's and the expert's real steps"""
     return dict(agent=agent_sa[agent_mask], expert=expert_sa[expert_mask], absorbing=(0, 0))

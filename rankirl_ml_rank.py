@@ -158,7 +158,8 @@ TASK_DEFAULTS = {
 }
 TASK_DEFAULTS |= {(env, "expert"): TASK_DEFAULTS[(env, "medium-expert")] for env, _ in list(TASK_DEFAULTS)}
 TASK_DEFAULTS |= {(env, "random"): TASK_DEFAULTS[(env, "medium-replay")] for env, _ in list(TASK_DEFAULTS)}
-RAL_REWARD_STEPS = 5  # a leader's few, fixed steps; PAL's cap is the loss's PAL_REWARD_STEPS
+PAL_REWARD_STEPS = 10  # PAL's cap, stopping early: more moved the reward too far (ML: to the clamp; ranking: dips)
+RAL_REWARD_STEPS = 5  # a leader's few, fixed steps
 ABSORBING_LR = 1e-2  # Adam moves a lone scalar by about lr a step; untuned
 
 
@@ -581,10 +582,6 @@ def with_absorbing(values: torch.Tensor, absorbing_value: torch.Tensor, count: i
 
 
 # ---- reward loss: maximum likelihood (eq. 3) plus ranking (eq. 5, 6) as a regularizer ----
-# the ranking term's minimum, off its targets by levels / (2 rank_coef): agent -3, expert 13 (clamped to 10)
-PAL_REWARD_STEPS = 50
-
-
 def mixup(agent: torch.Tensor, expert: torch.Tensor, lam) -> torch.Tensor:
     """Alg. 1 line 7: tau_lambda = lambda * tau_A + (1 - lambda) * tau_E (section 3.2.1), states and actions alike."""
     return lam * agent + (1 - lam) * expert
@@ -628,6 +625,7 @@ def reward_loss(reward_net: RewardNet, inputs: dict, args) -> tuple:
     loss, r_agent, r_expert = ranking_loss(reward_net, inputs)
     (n_agent, n_expert), r_abs = inputs["absorbing"], reward_net.absorbing_reward()
     ml = with_absorbing(r_agent, r_abs, n_agent) - with_absorbing(r_expert, r_abs, n_expert)
+    # the sum's minimum: the ranking targets off by levels / (2 rank_coef), agent -3, expert 13 (clamped to 10)
     return ml + args.rank_coef * loss, r_agent.mean(), r_expert.mean()
 
 

@@ -156,7 +156,8 @@ TASK_DEFAULTS = {
 }
 TASK_DEFAULTS |= {(env, "expert"): TASK_DEFAULTS[(env, "medium-expert")] for env, _ in list(TASK_DEFAULTS)}
 TASK_DEFAULTS |= {(env, "random"): TASK_DEFAULTS[(env, "medium-replay")] for env, _ in list(TASK_DEFAULTS)}
-RAL_REWARD_STEPS = 5  # a leader's few, fixed steps; PAL's cap is the loss's PAL_REWARD_STEPS
+PAL_REWARD_STEPS = 10  # PAL's cap, stopping early: more moved the reward too far (ML: to the clamp; ranking: dips)
+RAL_REWARD_STEPS = 5  # a leader's few, fixed steps
 ABSORBING_LR = 1e-2  # Adam moves a lone scalar by about lr a step; untuned
 
 
@@ -578,9 +579,6 @@ def with_absorbing(values: torch.Tensor, absorbing_value: torch.Tensor, count: i
 
 
 # ---- reward loss: ranking with mixup rankings and exp-beta targets (eq. 5, 6) ----
-PAL_REWARD_STEPS = 50  # a regression with a minimum: PAL fits it, with early stopping
-
-
 def mixup(agent: torch.Tensor, expert: torch.Tensor, lam) -> torch.Tensor:
     """Alg. 1 line 7: tau_lambda = lambda * tau_A + (1 - lambda) * tau_E (section 3.2.1), states and actions alike."""
     return lam * agent + (1 - lam) * expert

@@ -35,7 +35,7 @@ class Args:
     out: str = "results.png"
     """the PNG to write"""
     metric: Literal["normalized_score", "eval_return", "episode_length"] = "normalized_score"
-    """the progress.csv column to plot (episode_length: runs of this project since 2026-12-14)"""
+    """the progress.csv column to plot (episode_length: runs whose progress.csv has the column)"""
     bootstrap_reps: int = 2000
     """bootstrap resamples of the IQM's confidence interval"""
     bootstrap_seed: int = 0

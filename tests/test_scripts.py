@@ -74,7 +74,7 @@ def test_plot_results_draws_a_png(tmp_path):
     bad = subprocess.run([sys.executable, "scripts/plot_results.py", str(tmp_path), "--out", str(out)], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "not a rankirl run directory" in bad.stderr and "Traceback" not in bad.stderr
-    # fake runs have no episode_length column (runs from before 2026-12-14)
+    # fake runs have no episode_length column, as older runs
     old = subprocess.run([sys.executable, "scripts/plot_results.py", runs[0], "--metric", "episode_length", "--out",
                           str(out)],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -279,7 +279,7 @@ def test_benchmark_speed_default_run_measures_the_readme_figures(tmp_path, bf16)
     for what in ("setup: rankirl_rank.py and world_model.py imported, networks and data made",
                  "ceiling: 256 x 256 x 256 matmul, PyTorch's", "SAC updates, PyTorch's GEMMs, timing 1 of 1",
                  f"rollouts warm-up, 2048 x 2, {warmed_up}",
-                 "reference iteration: agent rollouts and 50 reward steps",
+                 "reference iteration: agent rollouts and 10 reward steps",
                  "reference iteration: rollouts, 500 x 3" + (" in bf16" if bf16 else ""),
                  "reference iteration: 5 SAC updates", "reference iteration: 1 evaluation episodes"):
         assert what in steps, (what, steps)

@@ -515,7 +515,7 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     assert saved["leader"] == leader and saved["expert_start_ratio"] == (0.5 if leader == "ral" else 0.0)
     assert saved["rollout_length"] == 43 and saved["penalty"] == "max-std"  # task defaults resolved
     # the loss's schedule
-    assert saved["reward_steps"] == ({"rankirl_ml": 10}.get(variant.__name__, 50) if leader == "pal" else 5)
+    assert saved["reward_steps"] == (10 if leader == "pal" else 5)
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     assert {"actor", "qf", "qf_target", "reward_net", "actor_optimizer", "q_optimizer", "alpha_optimizer",
             "reward_optimizer"} <= set(checkpoint)
@@ -971,9 +971,9 @@ def test_ral_reward_steps_pair_each_history_rollout_with_its_expert(tmp_path, ho
 @pytest.mark.parametrize("env, dataset, leader, expected", [
     # (rollout_length, penalty_coef, penalty, reward_steps, eval_env_id): Offline ML-IRL's per-task configs; expert data
     # borrows medium-expert's, random data medium-replay's
-    ("hopper", "random", "pal", (43, 5.90, "max-std", 50, "Hopper-v4")),
+    ("hopper", "random", "pal", (43, 5.90, "max-std", 10, "Hopper-v4")),
     ("halfcheetah", "expert", "ral", (5, 4.56, "max-std", 5, "HalfCheetah-v4")),
-    ("walker2d", "medium", "pal", (37, 0.99, "ensemble-std", 50, "Walker2d-v4")),
+    ("walker2d", "medium", "pal", (37, 0.99, "ensemble-std", 10, "Walker2d-v4")),
 ])
 def test_task_defaults_resolve_per_env_and_dataset(tmp_path, env, dataset, leader, expected):
     """The flags left to their per-task defaults, as args.json records them (written before any data is read: here the
