@@ -17,6 +17,7 @@ import csv
 import importlib.util
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -188,6 +189,7 @@ def check_resumes(out: str, cuda: bool) -> dict:
             return [{k: v for k, v in row.items() if k != "wall_time_s"} for row in csv.DictReader(f)]
 
     result = dict(cpu_run_resumed_on_cuda=len(variant_run("cpu_then_cuda", ["--no-cuda"], ["--cuda"])))
+    result["world_model_resumed_equals_unbroken"] = world_model_resumed(data, cuda)
     if not cuda:
         return result  # the others need --cuda-graph-updates
     result["eager_run_resumed_with_graphs"] = len(variant_run("eager_then_graphs", ["--cuda"],
@@ -198,7 +200,33 @@ def check_resumes(out: str, cuda: bool) -> dict:
     result["graph_run_resumed_equals_unbroken"] = resumed == unbroken
     result["graph_run_returns"] = dict(unbroken=[r["eval_return"] for r in unbroken],
                                        resumed=[r["eval_return"] for r in resumed])
+    extras = graphs + ["--absorbing", "--reward-tau", "0.2"]  # the absorbing state's reward and SAC's averaged reward
+    unbroken = variant_run("extras_unbroken", extras, None, iterations=(4, 4))
+    result["graph_run_absorbing_tau_resumed_equals_unbroken"] = variant_run("extras_resumed", extras, extras,
+                                                                             iterations=(2, 4)) == unbroken
     return result
+
+
+def world_model_resumed(data: str, cuda: bool) -> bool:
+    """world_model.py stopped by SIGTERM after its first epoch, then rerun: does it save the unbroken fit's weights?"""
+    def command(name: str) -> list:
+        return [sys.executable, "world_model.py", "--env", "hopper", "--dataset-path", f"{data}/hopper.hdf5",
+                "--save-path", f"{data}/{name}.pt", "--max-epochs", "4", "--patience", "50", "--num-members", "3",
+                "--num-elites", "2", "--output-dir", data, "--cuda" if cuda else "--no-cuda"]
+
+    done = subprocess.run(command("wm_unbroken"), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    stopped = subprocess.Popen(command("wm_resumed"), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True)
+    for line in stopped.stdout:
+        if line.startswith("epoch 1:"):
+            stopped.send_signal(signal.SIGTERM)
+            break
+    assert stopped.wait(timeout=300) == 0 and os.path.isfile(f"{data}/wm_resumed.training.pt"), stopped.stdout.read()
+    done = subprocess.run(command("wm_resumed"), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and "resuming from epoch" in done.stdout, done.stderr[-2000:]
+    a, b = (torch.load(f"{data}/{name}.pt", weights_only=True)["state_dict"] for name in ("wm_unbroken", "wm_resumed"))
+    return all(torch.equal(a[k], b[k]) for k in a)
 
 
 def run_pytest(out: str) -> dict:

@@ -16,6 +16,7 @@ def test_the_dry_run_passes_every_step_a_cpu_can(tmp_path):  # no "cuda" in its 
     assert steps["graphs"]["status"] == "skipped"  # CUDA only
     assert all(steps[name]["status"] == "ok" for name in ("pytest", "syncs", "resumes")), steps
     assert steps["syncs"]["counted"] is False and steps["resumes"]["cpu_run_resumed_on_cuda"] == 3
+    assert steps["resumes"]["world_model_resumed_equals_unbroken"] is True
     assert "passed" in steps["pytest"]["summary"]
     assert result.returncode == 0, (result.stdout[-3000:], json.dumps(report, indent=1)[-3000:])
     assert steps["benchmark"]["status"] == "ok" and steps["benchmark"]["k0"]["iteration_seconds"] > 0
