@@ -20,6 +20,7 @@ import collections
 import csv
 import fcntl
 import glob
+import importlib.util
 import json
 import os
 import platform
@@ -32,8 +33,8 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
-from typing import List, Literal, Optional
+from dataclasses import asdict, dataclass, field
+from typing import List, Literal, Optional, get_args
 
 import h5py
 import numpy as np
@@ -46,17 +47,24 @@ import plot_results  # noqa: E402  (scripts/ is no package: the statistics and c
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+Env = Literal["hopper", "halfcheetah", "walker2d"]
+Dataset = Literal["random", "medium", "medium-replay", "medium-expert", "expert"]
+ENVS, DATASETS = get_args(Env), get_args(Dataset)
+
+
 @dataclass
 class Args:
     """The paper's grid of offline IRL runs, locally or on SLURM. Flags after `--` go to every variant."""
 
     variants: List[Literal["ml", "rank", "ml_rank"]] = field(default_factory=lambda: ["ml", "rank", "ml_rank"])
     """the variants (rankirl_VARIANT.py)"""
-    envs: List[Literal["hopper", "halfcheetah", "walker2d"]] = field(default_factory=lambda: ["hopper", "halfcheetah"])
+    envs: List[Env] = field(default_factory=lambda: ["hopper", "halfcheetah"])
     """the MuJoCo tasks"""
-    datasets: List[Literal["random", "medium", "medium-replay", "medium-expert", "expert"]] = field(
-        default_factory=lambda: ["medium-replay", "medium-expert"])
+    datasets: List[Dataset] = field(default_factory=lambda: ["medium-replay", "medium-expert"])
     """the datasets the world models are trained on"""
+    tasks: List[str] = field(default_factory=list)
+    """ENV-DATASET pairs to run instead of every --envs x --datasets pair (e.g. hopper-medium-expert
+    walker2d-medium-replay)"""
     seeds: List[int] = field(default_factory=lambda: [1, 2, 3, 4])
     """seeds of each (env, dataset, variant); the paper reports at least 4"""
     iterations: int = 1000
@@ -71,6 +79,9 @@ class Args:
     """the expert demonstrations instead of D4RL's <env>-expert-v2 in --data-dir; {env} is filled in"""
     world_model_flags: str = ""
     """more flags for world_model.py, as one string (e.g. "--max-epochs 100 --no-cuda")"""
+    task_flags: List[str] = field(default_factory=list)
+    """more variant flags for one (env, dataset), each "ENV-DATASET: FLAGS" (e.g. "halfcheetah-medium-replay:
+    --rollout-length 5"); none may repeat a flag after `--`"""
     score: Literal["auto", "d4rl", "data"] = "auto"
     """d4rl: D4RL's reference returns; data: the data file's random_return, expert_return; auto: data if it has them"""
     executor: Literal["local", "slurm"] = "local"
@@ -159,6 +170,47 @@ def find_run(out: str, key: str, iterations: int):
     return ("resumable", resumable[-1]) if resumable else ("new", None)
 
 
+# a finished run's args.json entries that may differ from the command's: where files were, hardware, bookkeeping
+RUN_SPECIFIC = ("exp_name", "data_dir", "dataset_path", "expert_dataset_path", "world_model_path",
+                "world_model_max_epochs", "iterations", "cuda", "cuda_graph_updates", "output_dir", "save_every",
+                "resume")
+
+
+def command_settings(command: List[str]) -> dict:
+    """What a variant makes of a run's command: its own Args, parsed and resolved (per-task defaults filled in)."""
+    path = command[1]
+    if path not in _VARIANTS:
+        spec = importlib.util.spec_from_file_location(os.path.basename(path)[: -len(".py")], path)
+        _VARIANTS[path] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(_VARIANTS[path])
+    variant = _VARIANTS[path]
+    return asdict(variant.resolve(tyro.cli(variant.Args, args=command[2:])))
+
+
+_VARIANTS = {}
+
+
+def check_finished_settings(runs: list) -> None:
+    """Stops with one line where a finished run was made with other settings than its command's: the grid would
+    skip it and count it in the results. Entries an older args.json lacks (flags added since) are not compared."""
+    for spec in runs:
+        state, run_dir = find_run(spec.out, spec.key, spec.iterations)
+        if state != "finished":
+            continue
+        try:
+            with open(os.path.join(run_dir, "args.json")) as f:
+                saved = json.load(f)
+        except (OSError, ValueError) as e:
+            raise SystemExit(f"error: {run_dir}: finished, but its args.json cannot be read ({type(e).__name__}), so "
+                             f"its settings are unknown; move it out of {spec.out}")
+        wanted = command_settings(spec.command)
+        differ = [k for k in wanted if k in saved and k not in RUN_SPECIFIC and saved[k] != wanted[k]]
+        if differ:
+            flag = "--" + differ[0].replace("_", "-")
+            raise SystemExit(f"error: {run_dir}: finished with {flag} {saved[differ[0]]}, but this command gives "
+                             f"{wanted[differ[0]]}; pass the flags it ran with, or move it out of {spec.out}")
+
+
 # ---- data: each (env, dataset)'s world-model file, the env's expert file, and where their scores come from ----
 def dataset_file(args: Args, env: str, dataset: str) -> str:
     if args.dataset_path:
@@ -172,11 +224,27 @@ def expert_file(args: Args, env: str) -> str:
     return d4rl_file(args.data_dir, env, "expert")
 
 
+def grid_tasks(args: Args) -> List[tuple]:
+    """The (env, dataset) pairs of the grid: --tasks, else every --envs x --datasets pair."""
+    if not args.tasks:
+        return [(env, dataset) for env in args.envs for dataset in args.datasets]
+    pairs = [tuple(task.split("-", 1)) for task in args.tasks]  # env names hold no "-"
+    for task, pair in zip(args.tasks, pairs):
+        if len(pair) != 2 or pair[0] not in ENVS or pair[1] not in DATASETS:
+            raise SystemExit(f"error: --tasks {task}: not ENV-DATASET of {'/'.join(ENVS)} and "
+                             f"{'/'.join(DATASETS)} (e.g. hopper-medium-replay)")
+    return pairs
+
+
+def grid_envs(args: Args) -> List[str]:
+    return list(dict.fromkeys(env for env, _ in grid_tasks(args)))
+
+
 def fetch_missing_d4rl_files(args: Args) -> None:
     """Downloads missing D4RL files here, one at a time, before any job starts: two jobs would write the same file at
     once, and compute nodes often have no internet."""
-    wanted = [] if args.dataset_path else [(env, d) for env in args.envs for d in args.datasets]
-    wanted += [] if args.expert_dataset_path else [(env, "expert") for env in args.envs]
+    wanted = [] if args.dataset_path else grid_tasks(args)
+    wanted += [] if args.expert_dataset_path else [(env, "expert") for env in grid_envs(args)]
     missing = [(env, d) for env, d in wanted if not os.path.exists(d4rl_file(args.data_dir, env, d))]
     if missing:
         sys.path.insert(0, ROOT)
@@ -240,12 +308,18 @@ def log_path(out: str, key: str) -> str:
     return os.path.join(out, "logs", f"{key}.log")
 
 
-def machine() -> str:
-    """The hardware a job runs on: CPU model and the CPUs it may use, and the GPUs nvidia-smi lists."""
+def machine(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """The hardware a job runs on: CPU model and its widest vector unit (the GEMMs' kernels, hence the last bits of
+    a run, follow it: "AMD EPYC" names CPUs with AVX2 and with AVX-512), the CPUs it may use, nvidia-smi's GPUs."""
     cpu = platform.processor() or platform.machine()
     try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+        with open(cpuinfo) as f:  # the first CPU's block
+            first = f.read().split("\n\n")[0].splitlines()
+        info = {k.strip(): v.strip() for k, v in (line.split(":", 1) for line in first if ":" in line)}
+        cpu, flags = info.get("model name", cpu), set(info.get("flags", "").split())
+        unit = next((name for flag, name in [("amx_tile", "AMX"), ("avx512f", "AVX-512"), ("avx2", "AVX2")]
+                     if flag in flags), None)
+        cpu += f" ({unit})" if unit else ""
     except OSError:
         pass
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
@@ -418,37 +492,55 @@ def check_flags(flags: List[str], forbidden, where: str) -> None:
                              "use grid.py's own flags (--envs, --datasets, --seeds, --iterations, --output-dir, ...)")
 
 
+def task_flags(args: Args, variant_flags: List[str]) -> dict:
+    """--task-flags as {(env, dataset): [flags]}, each checked."""
+    tasks, given = {}, {f.split("=", 1)[0] for f in variant_flags if f.startswith("--")}
+    for entry in args.task_flags:
+        task, _, flags = entry.partition(":")
+        pair = next((p for p in grid_tasks(args) if "-".join(p) == task.strip()), None)
+        if pair is None or pair in tasks:
+            raise SystemExit(f"error: --task-flags {entry!r}: give \"ENV-DATASET: FLAGS\" once per (env, dataset) of "
+                             "this grid (--tasks, or --envs x --datasets)")
+        tasks[pair] = shlex.split(flags)
+        check_flags(tasks[pair], VARIANT_FLAGS_SET, f"--task-flags {task.strip()}")
+        repeated = [f for f in tasks[pair] if f.split("=", 1)[0] in given]
+        if repeated:
+            raise SystemExit(f"error: --task-flags {task.strip()}: {repeated[0].split('=', 1)[0]} is also after `--`; "
+                             "give it in one place")
+    return tasks
+
+
 def make_specs(args: Args, out: str, variant_flags: List[str]):
     """The world-model jobs and the run jobs, runs ordered seed by seed (early results cover every cell)."""
     world_model_flags = shlex.split(args.world_model_flags)
     check_flags(world_model_flags, WORLD_MODEL_FLAGS_SET, "--world-model-flags")
     check_flags(variant_flags, VARIANT_FLAGS_SET, "flags after --")
+    per_task = task_flags(args, variant_flags)
     threads = args.threads_per_run or (args.slurm_cpus_per_job if args.executor == "slurm" else None)
     if threads is None and "OMP_NUM_THREADS" not in os.environ:  # runs at once would share the cores, not fight
         threads = max(1, (os.cpu_count() or 1) // args.max_parallel)
     stop_timeout = max(args.slurm_signal_delay_s - 30, 30)  # what is left of the delay when the job has to end
     data_flags = ["--data-dir", os.path.abspath(args.data_dir)]
     world_models, runs = [], []
-    for env in args.envs:
-        for dataset in args.datasets:
+    for env, dataset in grid_tasks(args):
+        path = os.path.join(out, "world_models", f"{env}-{dataset}.pt")
+        paths = ["--dataset-path", dataset_file(args, env, dataset)] if args.dataset_path else []
+        command = [sys.executable, os.path.join(ROOT, "world_model.py"), "--env", env, "--dataset", dataset,
+                   *data_flags, *paths, "--output-dir", out, "--save-path", path, *world_model_flags]
+        world_models.append(JobSpec(f"world_model__{env}-{dataset}", "world_model", env, dataset, 0, command, out,
+                                    path, args.iterations, threads, stop_timeout))
+    for seed in args.seeds:
+        for env, dataset in grid_tasks(args):
             path = os.path.join(out, "world_models", f"{env}-{dataset}.pt")
             paths = ["--dataset-path", dataset_file(args, env, dataset)] if args.dataset_path else []
-            command = [sys.executable, os.path.join(ROOT, "world_model.py"), "--env", env, "--dataset", dataset,
-                       *data_flags, *paths, "--output-dir", out, "--save-path", path, *world_model_flags]
-            world_models.append(JobSpec(f"world_model__{env}-{dataset}", "world_model", env, dataset, 0, command, out,
-                                        path, args.iterations, threads, stop_timeout))
-    for seed in args.seeds:
-        for env in args.envs:
-            for dataset in args.datasets:
-                path = os.path.join(out, "world_models", f"{env}-{dataset}.pt")
-                paths = ["--dataset-path", dataset_file(args, env, dataset)] if args.dataset_path else []
-                paths += ["--expert-dataset-path", expert_file(args, env)] if args.expert_dataset_path else []
-                for variant in args.variants:
-                    command = [sys.executable, os.path.join(ROOT, f"rankirl_{variant}.py"), "--env", env, "--dataset",
-                               dataset, "--seed", str(seed), "--iterations", str(args.iterations), *data_flags, *paths,
-                               "--world-model-path", path, "--output-dir", out, *variant_flags]
-                    runs.append(JobSpec(run_key(env, dataset, variant, seed), variant, env, dataset, seed, command, out,
-                                        path, args.iterations, threads, stop_timeout))
+            paths += ["--expert-dataset-path", expert_file(args, env)] if args.expert_dataset_path else []
+            for variant in args.variants:
+                command = [sys.executable, os.path.join(ROOT, f"rankirl_{variant}.py"), "--env", env, "--dataset",
+                           dataset, "--seed", str(seed), "--iterations", str(args.iterations), *data_flags, *paths,
+                           "--world-model-path", path, "--output-dir", out, *variant_flags,
+                           *per_task.get((env, dataset), [])]
+                runs.append(JobSpec(run_key(env, dataset, variant, seed), variant, env, dataset, seed, command, out,
+                                    path, args.iterations, threads, stop_timeout))
     return world_models, runs
 
 
@@ -693,39 +785,38 @@ def collect_results(args: Args, out: str) -> dict:
     up to --iterations), their mean +- std (ddof 0, as plot_results.py) and IQM with its confidence interval; per
     variant over all tasks, the IQM stratified over (env, dataset) when every task has the same number of runs."""
     cells, missing, curves = [], [], []
-    for env in args.envs:
-        for dataset in args.datasets:
-            source = score_source(args, env, dataset)
-            for variant in args.variants:
-                seeds, finals, run_dirs, swings, dips, machines = [], [], [], [], [], []
-                for seed in args.seeds:
-                    key = run_key(env, dataset, variant, seed)
-                    state, run_dir = find_run(out, key, args.iterations)
-                    if state != "finished":
-                        status = read_status(out, key)
-                        missing.append(dict(env=env, dataset=dataset, variant=variant, seed=seed,
-                                            state=status.get("state", "not run"),
-                                            log=os.path.relpath(log_path(out, key), out)))
-                        continue
-                    its, scores = run_scores(run_dir, source, args.iterations)
-                    seeds.append(seed)
-                    finals.append(plot_results.final_value(scores))
-                    swing, dip_count = plot_results.stability(its, scores)
-                    swings.append(swing)
-                    dips.append(dip_count)
-                    run_dirs.append(os.path.relpath(run_dir, out))
-                    machines.append(" + ".join(job_machines(log_path(out, key))) or "not recorded")
-                    curves.append((env, dataset, VARIANT_LABELS[variant], its, scores, seed))
-                cell = dict(env=env, dataset=dataset, variant=variant, score=source[0], seeds=seeds,
-                            final_scores=finals, run_dirs=run_dirs, swings=swings, dips=dips, machines=machines)
-                if finals:
-                    iqm, lower, upper = plot_results.iqm_interval(np.array(finals), args.bootstrap_reps,
-                                                                  args.bootstrap_seed)
-                    cell.update(mean=float(np.mean(finals)), std=float(np.std(finals)), iqm=iqm, iqm_ci=[lower, upper],
-                                swing=float(np.nanmean(swings)) if np.isfinite(swings).any() else None)
-                cells.append(cell)
+    for env, dataset in grid_tasks(args):
+        source = score_source(args, env, dataset)
+        for variant in args.variants:
+            seeds, finals, run_dirs, swings, dips, machines = [], [], [], [], [], []
+            for seed in args.seeds:
+                key = run_key(env, dataset, variant, seed)
+                state, run_dir = find_run(out, key, args.iterations)
+                if state != "finished":
+                    status = read_status(out, key)
+                    missing.append(dict(env=env, dataset=dataset, variant=variant, seed=seed,
+                                        state=status.get("state", "not run"),
+                                        log=os.path.relpath(log_path(out, key), out)))
+                    continue
+                its, scores = run_scores(run_dir, source, args.iterations)
+                seeds.append(seed)
+                finals.append(plot_results.final_value(scores))
+                swing, dip_count = plot_results.stability(its, scores)
+                swings.append(swing)
+                dips.append(dip_count)
+                run_dirs.append(os.path.relpath(run_dir, out))
+                machines.append(" + ".join(job_machines(log_path(out, key))) or "not recorded")
+                curves.append((env, dataset, VARIANT_LABELS[variant], its, scores, seed))
+            cell = dict(env=env, dataset=dataset, variant=variant, score=source[0], seeds=seeds,
+                        final_scores=finals, run_dirs=run_dirs, swings=swings, dips=dips, machines=machines)
+            if finals:
+                iqm, lower, upper = plot_results.iqm_interval(np.array(finals), args.bootstrap_reps,
+                                                              args.bootstrap_seed)
+                cell.update(mean=float(np.mean(finals)), std=float(np.std(finals)), iqm=iqm, iqm_ci=[lower, upper],
+                            swing=float(np.nanmean(swings)) if np.isfinite(swings).any() else None)
+            cells.append(cell)
     aggregates = []
-    tasks = [(env, dataset) for env in args.envs for dataset in args.datasets]
+    tasks = grid_tasks(args)
     for variant in args.variants if len(tasks) > 1 else []:
         own = [c for c in cells if c["variant"] == variant]
         counts = {len(c["final_scores"]) for c in own}
@@ -748,14 +839,13 @@ def results_table(results: dict, args: Args) -> List[str]:
     cells = {(c["env"], c["dataset"], c["variant"]): c for c in results["cells"]}
     lines = ["| env, world-model data | " + " | ".join(VARIANT_LABELS[v] for v in args.variants) + " |",
              "|---|" + "---|" * len(args.variants)]
-    for env in args.envs:
-        for dataset in args.datasets:
-            row = []
-            for c in (cells[(env, dataset, variant)] for variant in args.variants):
-                seeds = f"{len(c['seeds'])} seed{'s' * (len(c['seeds']) != 1)}"
-                row.append(f"{c['mean']:.1f} +- {c['std']:.1f}; IQM {fmt_ci(c['iqm'], *c['iqm_ci'])} ({seeds})"
-                           if c["final_scores"] else "no finished run")
-            lines.append(f"| {env}, {dataset} | " + " | ".join(row) + " |")
+    for env, dataset in grid_tasks(args):
+        row = []
+        for c in (cells[(env, dataset, variant)] for variant in args.variants):
+            seeds = f"{len(c['seeds'])} seed{'s' * (len(c['seeds']) != 1)}"
+            row.append(f"{c['mean']:.1f} +- {c['std']:.1f}; IQM {fmt_ci(c['iqm'], *c['iqm_ci'])} ({seeds})"
+                       if c["final_scores"] else "no finished run")
+        lines.append(f"| {env}, {dataset} | " + " | ".join(row) + " |")
     return lines
 
 
@@ -801,7 +891,7 @@ def results_markdown(results: dict, args: Args) -> str:
                      "(scripts/make_dataset.py's `random_return`, `expert_return`)"}
     boot = results["bootstrap"]
     lines = ["# Results of scripts/grid.py", "",
-             f"{done} of {len(args.variants) * len(args.envs) * len(args.datasets) * len(args.seeds)} runs finished, "
+             f"{done} of {len(args.variants) * len(grid_tasks(args)) * len(args.seeds)} runs finished, "
              f"{results['iterations']} iterations each. Scores: "
              + "; ".join(f"{score[s]}" for s in results["score"]) + ". A run's final score is the mean of its last "
              "three evaluations. Per cell: mean +- std over seeds (ddof 0), and the interquartile mean (IQM, the 25% "
@@ -840,7 +930,7 @@ def plot_iqm(results: dict, args: Args, path: str) -> None:
     """rliable's interval estimates: one panel per (env, dataset), and one over all tasks where computed."""
     from rliable import plot_utils  # seaborn: seconds to import
 
-    tasks = [(env, dataset) for env in args.envs for dataset in args.datasets]
+    tasks = grid_tasks(args)
     names = [f"{env}\n{dataset}" for env, dataset in tasks]
     over = {a["variant"]: a for a in results["over_tasks"] if "iqm" in a}
     if over:
@@ -898,6 +988,12 @@ def parse_args(argv: List[str]):
         if argv[i] in ("--world-model-flags", "--slurm-additional") and i + 1 < len(argv):
             joined.append(f"{argv[i]}={argv[i + 1]}")
             i += 2
+        elif argv[i] == "--task-flags":  # its values hold flags too: up to the next grid.py flag
+            joined.append(argv[i])
+            i += 1
+            while i < len(argv) and not argv[i].startswith("--"):
+                joined.append(argv[i])
+                i += 1
         else:
             joined.append(argv[i])
             i += 1
@@ -910,15 +1006,17 @@ def check_args(args: Args) -> None:
         values = getattr(args, flag)
         if not values or len(set(values)) != len(values):
             raise SystemExit(f"error: --{flag} {' '.join(map(str, values))}: give each value once, at least one")
+    if len(set(grid_tasks(args))) != len(grid_tasks(args)):
+        raise SystemExit(f"error: --tasks {' '.join(args.tasks)}: give each value once")
     for flag in ("iterations", "max_parallel", "slurm_cpus_per_job", "slurm_time_min", "bootstrap_reps"):
         if getattr(args, flag) < 1:
             raise SystemExit(f"error: --{flag.replace('_', '-')} {getattr(args, flag)}: must be at least 1")
-    pairs = len(args.envs) * len(args.datasets)
+    pairs = len(grid_tasks(args))
     if args.dataset_path and pairs > 1 and not ("{env}" in args.dataset_path and "{dataset}" in args.dataset_path):
         raise SystemExit(f"error: --dataset-path {args.dataset_path}: {pairs} (env, dataset) pairs need {{env}} and "
                          "{dataset} in it")
-    if args.expert_dataset_path and len(args.envs) > 1 and "{env}" not in args.expert_dataset_path:
-        raise SystemExit(f"error: --expert-dataset-path {args.expert_dataset_path}: {len(args.envs)} envs need "
+    if args.expert_dataset_path and len(grid_envs(args)) > 1 and "{env}" not in args.expert_dataset_path:
+        raise SystemExit(f"error: --expert-dataset-path {args.expert_dataset_path}: {len(grid_envs(args))} envs need "
                          "{env} in it")
 
 
@@ -927,11 +1025,12 @@ if __name__ == "__main__":
     check_args(args)
     out = os.path.abspath(args.output_dir)
     world_models, runs = make_specs(args, out, variant_flags)
+    check_finished_settings(runs)
     # runs committed without their world models (another machine): one whose runs have all finished is not trained
     world_models = [w for w in world_models if os.path.isfile(w.world_model_path) or any(
         find_run(out, r.key, r.iterations)[0] != "finished" for r in runs if (r.env, r.dataset) == (w.env, w.dataset))]
     counts = [f"{len(getattr(args, f))} {f[:-1]}{'s' * (len(getattr(args, f)) > 1)}"
-              for f in ("variants", "envs", "datasets", "seeds")]
+              for f in ("variants", *(("tasks",) if args.tasks else ("envs", "datasets")), "seeds")]
     print(f"grid: {' x '.join(counts)} = {len(runs)} runs of {args.iterations} iterations and {len(world_models)} "
           f"world model(s), in {out} ({args.executor}"
           + (f", {args.max_parallel} at a time)" if args.executor == "local" else ")"))
@@ -952,11 +1051,11 @@ if __name__ == "__main__":
     except BlockingIOError:
         raise SystemExit(f"error: {out}: another grid.py works on it now; wait for it, or stop it (Ctrl-C)")
     fetch_missing_d4rl_files(args)
-    for env in args.envs:  # a missing data file stops here, not in every job
-        for dataset in args.datasets:
-            if not os.path.isfile(dataset_file(args, env, dataset)):
-                raise SystemExit(f"error: {dataset_file(args, env, dataset)}: no such file; "
-                                 "check --dataset-path / --data-dir")
+    for env, dataset in grid_tasks(args):  # a missing data file stops here, not in every job
+        if not os.path.isfile(dataset_file(args, env, dataset)):
+            raise SystemExit(f"error: {dataset_file(args, env, dataset)}: no such file; "
+                             "check --dataset-path / --data-dir")
+    for env in grid_envs(args):
         if not os.path.isfile(expert_file(args, env)):
             raise SystemExit(f"error: {expert_file(args, env)}: no such file; check --expert-dataset-path / --data-dir")
     states = (run_local if args.executor == "local" else run_slurm)(args, world_models, runs)

@@ -175,6 +175,65 @@ def test_flags_pass_through_and_bad_ones_stop_with_one_line(grid, data, tmp_path
         "error: --executor slurm: sbatch not found here"), result.stderr
 
 
+def test_task_flags_go_to_their_own_env_and_dataset_only(grid, tmp_path):
+    args, tail = grid.parse_args(["--envs", "hopper", "halfcheetah", "--datasets", "medium-replay", "--task-flags",
+                                  "halfcheetah-medium-replay: --rollout-length 5 --penalty max-std", "--seeds", "1",
+                                  "--", "--no-cuda"])
+    assert args.seeds == [1] and tail == ["--no-cuda"]
+    _, runs = grid.make_specs(args, str(tmp_path), tail)
+    commands = {r.env: r.command for r in runs if r.kind == "ml"}
+    assert commands["halfcheetah"][-5:] == ["--no-cuda", "--rollout-length", "5", "--penalty", "max-std"]
+    assert commands["hopper"][-1] == "--no-cuda" and "--rollout-length" not in commands["hopper"]
+    # --tasks: the pairs named, not every --envs x --datasets pair
+    args, tail = grid.parse_args(["--tasks", "hopper-medium-expert", "walker2d-medium-replay", "--task-flags",
+                                  "walker2d-medium-replay: --rollout-length 5", "--seeds", "1", "--", "--no-cuda"])
+    world_models, runs = grid.make_specs(args, str(tmp_path), tail)
+    assert [(w.env, w.dataset) for w in world_models] == [("hopper", "medium-expert"), ("walker2d", "medium-replay")]
+    variants = ("ml", "rank", "ml_rank")
+    assert [(r.env, r.kind) for r in runs] == [(e, v) for e in ("hopper", "walker2d") for v in variants]
+    assert runs[-1].command[-3:] == ["--no-cuda", "--rollout-length", "5"] and runs[0].command[-1] == "--no-cuda"
+    for tasks, error in ((["hopper-medium-replay", "hopper-medium-replay"], "give each value once"),
+                         (["hopper_medium"], "error: --tasks hopper_medium: not ENV-DATASET")):
+        with pytest.raises(SystemExit, match=re.escape(error)):
+            grid.check_args(grid.parse_args(["--tasks", *tasks])[0])
+    for entry, error in (("walker2d-medium-replay: --rollout-length 5", "error: --task-flags 'walker2d-medium-replay"),
+                         ("hopper-medium-replay: --seed 3", "error: --task-flags hopper-medium-replay: --seed is set"),
+                         ("hopper-medium-replay: --no-cuda", "error: --task-flags hopper-medium-replay: --no-cuda is "
+                                                              "also after `--`; give it in one place")):
+        args, tail = grid.parse_args(["--envs", "hopper", "--datasets", "medium-replay", "--task-flags", entry,
+                                      "--", "--no-cuda"])
+        with pytest.raises(SystemExit, match="^" + re.escape(error)):
+            grid.make_specs(args, str(tmp_path), tail)
+
+
+def test_a_finished_run_made_with_other_settings_stops_the_grid(grid, tmp_path):
+    args, tail = grid.parse_args(["--envs", "hopper", "--datasets", "medium-replay", "--variants", "ml", "--seeds",
+                                  "1", "--iterations", "2", "--", "--penalty-coef", "2.5"])
+    _, runs = grid.make_specs(args, str(tmp_path), tail)
+    settings = grid.command_settings(runs[0].command)  # the variant's own resolve(): per-task defaults filled in
+    assert (settings["penalty_coef"], settings["rollout_length"], settings["penalty"]) == (2.5, 43, "max-std")
+    run_dir = fake_run(tmp_path, runs[0].key, 1, 2, False)
+    with pytest.raises(SystemExit, match=re.escape(f"error: {run_dir}: finished, but its args.json cannot be read")):
+        grid.check_finished_settings(runs)
+    saved = {**settings, "data_dir": "/elsewhere", "cuda": True, "resume": run_dir}  # where and how: not compared
+    del saved["reward_tau"]  # an older run, from before a flag: what it lacks is not compared
+    with open(os.path.join(run_dir, "args.json"), "w") as f:
+        json.dump(saved, f)
+    grid.check_finished_settings(runs)
+    with open(os.path.join(run_dir, "args.json"), "w") as f:
+        json.dump({**saved, "rollout_length": 5}, f)
+    with pytest.raises(SystemExit, match="^" + re.escape(f"error: {run_dir}: finished with --rollout-length 5, but "
+                                                         "this command gives 43; pass the flags it ran with")):
+        grid.check_finished_settings(runs)
+    # on the command line: the one line, before anything starts
+    result = subprocess.run([sys.executable, "scripts/grid.py", "--envs", "hopper", "--datasets", "medium-replay",
+                             "--variants", "ml", "--seeds", "1", "--iterations", "2", "--output-dir", str(tmp_path),
+                             "--dry-run", "--", "--penalty-coef", "2.5"], cwd=ROOT, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode != 0 and result.stderr.strip().splitlines()[-1].startswith(
+        f"error: {run_dir}: finished with --rollout-length 5"), result.stderr
+
+
 def test_scores_against_the_datas_own_random_and_expert_returns(grid, data, tmp_path):
     import h5py
 
@@ -231,6 +290,12 @@ def test_results_name_each_runs_hardware_from_its_log(grid, tmp_path):
             "AMD EPYC, 2 CPUs: 1 run.") in grid.results_markdown(results, args)
     machine = grid.machine()
     assert re.fullmatch(r".+, [0-9]+ CPUs(; .+)?", machine) and "\n" not in machine
+    cpus = machine.split(", ")[-1].split(";")[0]
+    for flags, unit in [("fpu avx avx2", " (AVX2)"), ("avx2 avx512f avx512bw", " (AVX-512)"),
+                        ("avx512f amx_bf16 amx_tile", " (AMX)"), ("fpu sse2", "")]:  # the widest named, from CPU 0
+        (tmp_path / "cpuinfo").write_text(f"processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: {flags}\n\n"
+                                          "processor\t: 1\nmodel name\t: other\nflags\t\t: avx512f\n")
+        assert grid.machine(str(tmp_path / "cpuinfo")).startswith(f"AMD EPYC{unit}, {cpus}")
 
 
 
