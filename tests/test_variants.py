@@ -615,6 +615,11 @@ def test_a_world_model_of_other_data_loads_with_a_warning(variant, tmp_path, hop
     other.write_bytes(open(hopper_file, "rb").read())
     variant.load_world_model(world_model_file, "hopper", 11, 3, torch.device("cpu"), hopper_file)
     assert "warning" not in capsys.readouterr().out
+    moved = tmp_path / "clone" / os.path.basename(hopper_file)  # the same file in a clone elsewhere: no warning
+    moved.parent.mkdir()
+    moved.write_bytes(open(hopper_file, "rb").read())
+    variant.load_world_model(world_model_file, "hopper", 11, 3, torch.device("cpu"), str(moved))
+    assert "warning" not in capsys.readouterr().out
     variant.load_world_model(world_model_file, "hopper", 11, 3, torch.device("cpu"), str(other))
     assert f"was trained on {os.path.abspath(hopper_file)}, not on this run's {other}" in capsys.readouterr().out
 
