@@ -180,34 +180,38 @@ def command_settings(command: List[str]) -> dict:
     """What a variant makes of a run's command: its own Args, parsed and resolved (per-task defaults filled in)."""
     path = command[1]
     if path not in _VARIANTS:
-        spec = importlib.util.spec_from_file_location(os.path.basename(path)[: -len(".py")], path)
-        _VARIANTS[path] = importlib.util.module_from_spec(spec)
+        name = "_grid_" + os.path.basename(path)[: -len(".py")]  # in sys.modules: tyro's errors read its source
+        spec = importlib.util.spec_from_file_location(name, path)
+        _VARIANTS[path] = sys.modules[name] = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(_VARIANTS[path])
     variant = _VARIANTS[path]
-    return asdict(variant.resolve(tyro.cli(variant.Args, args=command[2:])))
+    args = tyro.cli(variant.Args, args=command[2:])
+    args.cuda, args.cuda_graph_updates = False, 0  # not compared; resolve() would ask this machine for a GPU
+    return asdict(variant.resolve(args))
 
 
 _VARIANTS = {}
 
 
 def check_finished_settings(runs: list) -> None:
-    """Stops with one line where a finished run was made with other settings than its command's: the grid would
-    skip it and count it in the results. Entries an older args.json lacks (flags added since) are not compared."""
+    """Stops with one line where a finished or resumable run was made with other settings than its command's: the
+    grid would count it in the results (a resumed run would go on with the new ones). Entries an older args.json
+    lacks (flags added since) are not compared."""
     for spec in runs:
         state, run_dir = find_run(spec.out, spec.key, spec.iterations)
-        if state != "finished":
+        if state == "new":
             continue
         try:
             with open(os.path.join(run_dir, "args.json")) as f:
                 saved = json.load(f)
         except (OSError, ValueError) as e:
-            raise SystemExit(f"error: {run_dir}: finished, but its args.json cannot be read ({type(e).__name__}), so "
+            raise SystemExit(f"error: {run_dir}: {state}, but its args.json cannot be read ({type(e).__name__}), so "
                              f"its settings are unknown; move it out of {spec.out}")
         wanted = command_settings(spec.command)
         differ = [k for k in wanted if k in saved and k not in RUN_SPECIFIC and saved[k] != wanted[k]]
         if differ:
             flag = "--" + differ[0].replace("_", "-")
-            raise SystemExit(f"error: {run_dir}: finished with {flag} {saved[differ[0]]}, but this command gives "
+            raise SystemExit(f"error: {run_dir}: {state} with {flag} {saved[differ[0]]}, but this command gives "
                              f"{wanted[differ[0]]}; pass the flags it ran with, or move it out of {spec.out}")
 
 
@@ -494,7 +498,8 @@ def check_flags(flags: List[str], forbidden, where: str) -> None:
 
 def task_flags(args: Args, variant_flags: List[str]) -> dict:
     """--task-flags as {(env, dataset): [flags]}, each checked."""
-    tasks, given = {}, {f.split("=", 1)[0] for f in variant_flags if f.startswith("--")}
+    name = lambda flag: flag.split("=", 1)[0].replace("--no-", "--", 1)  # noqa: E731  (--no-cuda is --cuda's)
+    tasks, given = {}, {name(f) for f in variant_flags if f.startswith("--")}
     for entry in args.task_flags:
         task, _, flags = entry.partition(":")
         pair = next((p for p in grid_tasks(args) if "-".join(p) == task.strip()), None)
@@ -503,7 +508,7 @@ def task_flags(args: Args, variant_flags: List[str]) -> dict:
                              "this grid (--tasks, or --envs x --datasets)")
         tasks[pair] = shlex.split(flags)
         check_flags(tasks[pair], VARIANT_FLAGS_SET, f"--task-flags {task.strip()}")
-        repeated = [f for f in tasks[pair] if f.split("=", 1)[0] in given]
+        repeated = [f for f in tasks[pair] if f.startswith("--") and name(f) in given]
         if repeated:
             raise SystemExit(f"error: --task-flags {task.strip()}: {repeated[0].split('=', 1)[0]} is also after `--`; "
                              "give it in one place")

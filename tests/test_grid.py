@@ -225,13 +225,24 @@ def test_a_finished_run_made_with_other_settings_stops_the_grid(grid, tmp_path):
     with pytest.raises(SystemExit, match="^" + re.escape(f"error: {run_dir}: finished with --rollout-length 5, but "
                                                          "this command gives 43; pass the flags it ran with")):
         grid.check_finished_settings(runs)
+    (tmp_path / os.path.basename(run_dir) / "progress.csv").write_text("iteration,normalized_score\n1,1.0\n")
+    (tmp_path / os.path.basename(run_dir) / "checkpoint.pt").write_bytes(b"")  # stopped: resuming would mix settings
+    with pytest.raises(SystemExit, match="^" + re.escape(f"error: {run_dir}: resumable with --rollout-length 5")):
+        grid.check_finished_settings(runs)
+    # a GPU-only flag on a machine without one: not compared, and resolve() is not asked about it
+    gpu_args, gpu_flags = grid.parse_args(["--envs", "hopper", "--datasets", "medium-replay", "--variants", "ml",
+                                           "--seeds", "1", "--", "--cuda-graph-updates", "10"])
+    _, gpu_runs = grid.make_specs(gpu_args, str(tmp_path), gpu_flags)
+    assert grid.command_settings(gpu_runs[0].command)["cuda_graph_updates"] == 0
+    with pytest.raises(SystemExit):  # a mistyped flag: tyro's own error, no traceback
+        grid.command_settings(runs[0].command + ["--rollout-lenght", "5"])
     # on the command line: the one line, before anything starts
     result = subprocess.run([sys.executable, "scripts/grid.py", "--envs", "hopper", "--datasets", "medium-replay",
                              "--variants", "ml", "--seeds", "1", "--iterations", "2", "--output-dir", str(tmp_path),
                              "--dry-run", "--", "--penalty-coef", "2.5"], cwd=ROOT, capture_output=True, text=True,
                             timeout=120)
     assert result.returncode != 0 and result.stderr.strip().splitlines()[-1].startswith(
-        f"error: {run_dir}: finished with --rollout-length 5"), result.stderr
+        f"error: {run_dir}: resumable with --rollout-length 5"), result.stderr
 
 
 def test_scores_against_the_datas_own_random_and_expert_returns(grid, data, tmp_path):
