@@ -336,7 +336,6 @@ def load_world_model(path: str, env: str, obs_dim: int, act_dim: int, device, da
         raise SystemExit(f"error: {path}: world model for {checkpoint['env']} (obs {config['obs_dim']}, act "
                          f"{config['act_dim']}), not {env} (obs {obs_dim}, act {act_dim}); pass the right "
                          "--world-model-path")
-    # by file name, not path: a committed world model moves with the clone that holds it and its data
     if os.path.basename(checkpoint.get("dataset_path", dataset_path)) != os.path.basename(dataset_path):
         print(f"warning: {path} was trained on {checkpoint['dataset_path']}, "
               f"not on this run's {os.path.abspath(dataset_path)}")

@@ -63,8 +63,7 @@ class Args:
     datasets: List[Dataset] = field(default_factory=lambda: ["medium-replay", "medium-expert"])
     """the datasets the world models are trained on"""
     tasks: List[str] = field(default_factory=list)
-    """ENV-DATASET pairs to run instead of every --envs x --datasets pair (e.g. hopper-medium-expert
-    walker2d-medium-replay)"""
+    """ENV-DATASET pairs instead of every --envs x --datasets pair (e.g. hopper-medium-expert walker2d-medium-replay)"""
     seeds: List[int] = field(default_factory=lambda: [1, 2, 3, 4])
     """seeds of each (env, dataset, variant); the paper reports at least 4"""
     iterations: int = 1000
@@ -80,8 +79,7 @@ class Args:
     world_model_flags: str = ""
     """more flags for world_model.py, as one string (e.g. "--max-epochs 100 --no-cuda")"""
     task_flags: List[str] = field(default_factory=list)
-    """more variant flags for one (env, dataset), each "ENV-DATASET: FLAGS" (e.g. "halfcheetah-medium-replay:
-    --rollout-length 5"); none may repeat a flag after `--`"""
+    """more variant flags for one task, "ENV-DATASET: FLAGS" each (e.g. "hopper-medium-replay: --rollout-length 5")"""
     score: Literal["auto", "d4rl", "data"] = "auto"
     """d4rl: D4RL's reference returns; data: the data file's random_return, expert_return; auto: data if it has them"""
     executor: Literal["local", "slurm"] = "local"
@@ -199,8 +197,8 @@ def check_finished_settings(runs: list) -> None:
     lacks (flags added since) are not compared."""
     for spec in runs:
         state, run_dir = find_run(spec.out, spec.key, spec.iterations)
-        if state == "new":
-            continue
+        if state == "new" or (state == "resumable" and not os.path.isfile(os.path.join(run_dir, "args.json"))):
+            continue  # a stopped run without args.json: the variant's resume checks its checkpoint
         try:
             with open(os.path.join(run_dir, "args.json")) as f:
                 saved = json.load(f)
