@@ -174,6 +174,9 @@ RUN_SPECIFIC = ("exp_name", "data_dir", "dataset_path", "expert_dataset_path", "
                 "resume")
 
 
+_VARIANTS = {}  # variant script path -> its module, loaded once
+
+
 def command_settings(command: List[str]) -> dict:
     """What a variant makes of a run's command: its own Args, parsed and resolved (per-task defaults filled in)."""
     path = command[1]
@@ -186,9 +189,6 @@ def command_settings(command: List[str]) -> dict:
     args = tyro.cli(variant.Args, args=command[2:])
     args.cuda, args.cuda_graph_updates = False, 0  # not compared; resolve() would ask this machine for a GPU
     return asdict(variant.resolve(args))
-
-
-_VARIANTS = {}
 
 
 def check_finished_settings(runs: list) -> None:
@@ -496,7 +496,9 @@ def check_flags(flags: List[str], forbidden, where: str) -> None:
 
 def task_flags(args: Args, variant_flags: List[str]) -> dict:
     """--task-flags as {(env, dataset): [flags]}, each checked."""
-    name = lambda flag: flag.split("=", 1)[0].replace("--no-", "--", 1)  # noqa: E731  (--no-cuda is --cuda's)
+    def name(flag: str) -> str:  # --no-cuda is --cuda's
+        return flag.split("=", 1)[0].replace("--no-", "--", 1)
+
     tasks, given = {}, {name(f) for f in variant_flags if f.startswith("--")}
     for entry in args.task_flags:
         task, _, flags = entry.partition(":")
@@ -1009,12 +1011,13 @@ def check_args(args: Args) -> None:
         values = getattr(args, flag)
         if not values or len(set(values)) != len(values):
             raise SystemExit(f"error: --{flag} {' '.join(map(str, values))}: give each value once, at least one")
-    if len(set(grid_tasks(args))) != len(grid_tasks(args)):
+    tasks = grid_tasks(args)
+    if len(set(tasks)) != len(tasks):
         raise SystemExit(f"error: --tasks {' '.join(args.tasks)}: give each value once")
     for flag in ("iterations", "max_parallel", "slurm_cpus_per_job", "slurm_time_min", "bootstrap_reps"):
         if getattr(args, flag) < 1:
             raise SystemExit(f"error: --{flag.replace('_', '-')} {getattr(args, flag)}: must be at least 1")
-    pairs = len(grid_tasks(args))
+    pairs = len(tasks)
     if args.dataset_path and pairs > 1 and not ("{env}" in args.dataset_path and "{dataset}" in args.dataset_path):
         raise SystemExit(f"error: --dataset-path {args.dataset_path}: {pairs} (env, dataset) pairs need {{env}} and "
                          "{dataset} in it")
