@@ -892,7 +892,7 @@ if __name__ == "__main__":
         logged = {f"losses/{k}": v for k, v in sac_info.items()}
         logged.update({"losses/reward_loss": reward_info["reward_loss"], "reward/agent_mean": reward_info["agent_mean"],
                        "reward/expert_mean": reward_info["expert_mean"], "reward/steps": reward_info["steps"],
-                       "reward/absorbing": reward_net.absorbing_reward(),
+                       "reward/absorbing": reward_net.absorbing.item() if args.absorbing else 0.0,
                        "model/penalty_mean": kept["penalties"].mean(),
                        "model/rollout_steps_mean": branch["mask"].float().sum(1).mean()})
         logged = {k: float(v) for k, v in logged.items()}

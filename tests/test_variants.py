@@ -504,6 +504,7 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
                      *(["--expert-start-ratio", "0.5", "--penalty-members", "elites", "--absorbing"]
                        if leader == "ral" else []))
     assert out.returncode == 0, out.stderr[-3000:]
+    assert f"{variant.__name__}.py:" not in out.stderr, out.stderr[-3000:]  # no warning raised by the script's own lines
     run_dir, rows = read_progress(tmp_path)
     assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["sac_updates"]) == 20
     assert all(np.isfinite(float(r["normalized_score"])) and np.isfinite(float(r["eval_return"])) for r in rows)
