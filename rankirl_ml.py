@@ -114,8 +114,6 @@ class Args:
     """pal: stop after this many steps without a lower held-out loss; 0: no holdout, all steps"""
     reward_tau: float = 1.0
     """SAC's reward: a Polyak average of the reward net, moved this share to it per update; 1: the net"""
-    absorbing: bool = False
-    """DAC's absorbing state s_abs after real ends, of learned reward r_abs (off: 0)"""
     # the l2 term gives the linear loss a minimum, so the reward cannot drift to the clamp (eq. 3 alone did)
     reward_l2: float = 0.1
     """c of the l2 term c (mean_A (r - m)^2 + mean_E (r - m)^2), m = 1/(2c): least at agent 0, expert 1/c; 0: eq. 3"""
@@ -156,7 +154,6 @@ TASK_DEFAULTS |= {(env, "expert"): TASK_DEFAULTS[(env, "medium-expert")] for env
 TASK_DEFAULTS |= {(env, "random"): TASK_DEFAULTS[(env, "medium-replay")] for env, _ in list(TASK_DEFAULTS)}
 PAL_REWARD_STEPS = 10  # PAL's cap, stopping early: more moved the reward too far (ML: to the clamp; ranking: dips)
 RAL_REWARD_STEPS = 5  # a leader's few, fixed steps
-ABSORBING_LR = 1e-2  # Adam moves a lone scalar by about lr a step; untuned
 
 
 def resolve(args: Args) -> Args:
@@ -256,8 +253,7 @@ def load_dataset(path: str, env_id: str) -> dict:
 
 
 def load_expert_trajectories(path: str, env_id: str, num_trajs: int, horizon: int):
-    """The first `num_trajs` trajectories, cut or padded to `horizon`: obs, actions [N, H, d], mask [N, H], and
-    absorbing [N, H] (the padding after a terminal)."""
+    """The first `num_trajs` trajectories, cut or padded to `horizon`: obs, actions [N, H, d], mask [N, H]."""
     data = load_dataset(path, env_id)
     ends = np.flatnonzero(data["terminals"] | data["timeouts"]) + 1
     if len(ends) == 0 or ends[-1] != len(data["observations"]):
@@ -267,14 +263,13 @@ def load_expert_trajectories(path: str, env_id: str, num_trajs: int, horizon: in
                          "trajectories")
     obs = np.zeros((num_trajs, horizon, data["observations"].shape[1]), np.float32)
     actions = np.zeros((num_trajs, horizon, data["actions"].shape[1]), np.float32)
-    mask, absorbing = np.zeros((num_trajs, horizon), bool), np.zeros((num_trajs, horizon), bool)
+    mask = np.zeros((num_trajs, horizon), bool)
     for i, (start, end) in enumerate(zip(np.concatenate([[0], ends[:-1]]), ends[:num_trajs])):
         length = min(end - start, horizon)
         obs[i, :length] = data["observations"][start : start + length]
         actions[i, :length] = data["actions"][start : start + length]
         mask[i, :length] = True
-        absorbing[i, length:] = data["terminals"][end - 1]
-    return obs, actions, mask, absorbing
+    return obs, actions, mask
 
 
 # ---- the world model: copied from world_model.py; next states come from the elites only ----
@@ -481,7 +476,6 @@ def sac_batch(dataset: dict, buffer: ModelBuffer, reward_net, batch_size: int, n
         penalties = torch.cat([torch.zeros(num_real, device=device), fake["penalties"]])
         rewards = reward_net(torch.cat([batch["observations"], batch["actions"]], -1))
         batch["rewards"] = rewards - penalty_coef * penalties
-        batch["absorbing_reward"] = reward_net.absorbing_reward()
     return batch
 
 
@@ -492,9 +486,8 @@ def sac_update(batch: dict, actor, qf, qf_target, log_alpha, actor_optimizer, q_
     with torch.no_grad():
         next_act, next_log_prob = actor.sample(batch["next_observations"])
         next_q = qf_target(batch["next_observations"], next_act).min(0).values - alpha * next_log_prob
-        # an end leads to s_abs, looping: V = r_abs / (1 - gamma); `where`, not (1 - done) *: 0 * NaN is NaN
-        absorbing_value = batch["absorbing_reward"] / (1 - args.gamma)
-        target_q = batch["rewards"] + args.gamma * torch.where(batch["dones"].bool(), absorbing_value, next_q)
+        # an end is worth 0 from then on; `where`, not (1 - done) *: 0 * NaN is NaN
+        target_q = batch["rewards"] + args.gamma * torch.where(batch["dones"].bool(), 0.0, next_q)
     q = qf(batch["observations"], batch["actions"])  # [2, B]
     qf_loss = ((q - target_q) ** 2).mean(1).sum()
     q_optimizer.zero_grad()
@@ -540,27 +533,20 @@ def capture_cuda_graph(fn):
 class RewardNet(nn.Module):
     """r(s, a): Linear 256, BatchNorm, ReLU, Linear 256, ReLU, Linear 1, clamped to [-10, 10] (section 4)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int = 256, absorbing: bool = False):
+    def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int = 256):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden_dim), nn.BatchNorm1d(hidden_dim), nn.ReLU(),
                                  nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, 1))
-        # r(s_abs), a scalar: an indicator input would skew batch norm
-        self.absorbing = nn.Parameter(torch.zeros(1)) if absorbing else None
 
     def forward(self, sa: torch.Tensor) -> torch.Tensor:  # [B, obs_dim + act_dim] -> [B]
         return self.net(sa).squeeze(-1).clamp(-10, 10)
 
-    def absorbing_reward(self):
-        """r_abs (--absorbing), else 0.0."""
-        return self.absorbing[0] if self.absorbing is not None else 0.0
-
 
 def make_reward(obs_dim: int, act_dim: int, args: Args, device) -> tuple:
-    """The reward net, its Adam (r_abs's own group), and SAC's reward net (a copy under --reward-tau)."""
-    reward_net = RewardNet(obs_dim, act_dim, absorbing=args.absorbing).to(device).eval()
-    groups = [dict(params=list(reward_net.net.parameters()))] + (
-        [dict(params=[reward_net.absorbing], lr=ABSORBING_LR, weight_decay=0.0)] if args.absorbing else [])
-    optimizer = torch.optim.Adam(groups, lr=args.reward_lr, weight_decay=args.reward_weight_decay, fused=True)
+    """The reward net, its Adam, and SAC's reward net (a copy under --reward-tau)."""
+    reward_net = RewardNet(obs_dim, act_dim).to(device).eval()
+    optimizer = torch.optim.Adam(reward_net.parameters(), lr=args.reward_lr, weight_decay=args.reward_weight_decay,
+                                 fused=True)
     return reward_net, optimizer, copy.deepcopy(reward_net) if args.reward_tau < 1 else reward_net
 
 
@@ -571,15 +557,10 @@ def move_average(average: nn.Module, net: nn.Module, tau: float) -> None:
                 a.lerp_(x, tau)
 
 
-def with_absorbing(values: torch.Tensor, absorbing_value: torch.Tensor, count: int) -> torch.Tensor:
-    """Mean of `values` with `count` more rows of `absorbing_value` (s_abs's steps)."""
-    return values.mean() if not count else (values.sum() + count * absorbing_value) / (len(values) + count)
-
-
 # ---- reward loss: maximum likelihood (eq. 3) ----
 def reward_inputs(agent_sa, agent_mask, expert_sa, expert_mask, args) -> dict:
     """The loss's inputs: sa [N, H, d], mask [N, H] -> the agent's and the expert's real steps"""
-    return dict(agent=agent_sa[agent_mask], expert=expert_sa[expert_mask], absorbing=(0, 0))
+    return dict(agent=agent_sa[agent_mask], expert=expert_sa[expert_mask])
 
 
 def reward_loss(reward_net: RewardNet, inputs: dict, args) -> tuple:
@@ -589,10 +570,8 @@ def reward_loss(reward_net: RewardNet, inputs: dict, args) -> tuple:
     r_agent, r_expert = reward_net(torch.cat([agent, expert])).split([len(agent), len(expert)])
     # centred at m = 1/(2c), so that the agent's optimum is 0: below 0, ending an episode beats living (Hopper fell)
     centre = 0.5 / args.reward_l2 if args.reward_l2 > 0 else 0.0
-    (n_agent, n_expert), r_abs = inputs["absorbing"], reward_net.absorbing_reward()
-    l2 = args.reward_l2 * (with_absorbing((r_agent - centre).pow(2), (r_abs - centre) ** 2, n_agent)
-                           + with_absorbing((r_expert - centre).pow(2), (r_abs - centre) ** 2, n_expert))
-    ml = with_absorbing(r_agent, r_abs, n_agent) - with_absorbing(r_expert, r_abs, n_expert)
+    l2 = args.reward_l2 * ((r_agent - centre).pow(2).mean() + (r_expert - centre).pow(2).mean())
+    ml = r_agent.mean() - r_expert.mean()
     return ml + l2, r_agent.mean(), r_expert.mean()
 
 
@@ -600,9 +579,9 @@ def reward_loss(reward_net: RewardNet, inputs: dict, args) -> tuple:
 
 
 def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps: int,
-                  patience: Optional[int], args, expert_absorbing: Optional[torch.Tensor] = None) -> dict:
+                  patience: Optional[int], args) -> dict:
     """Alg. 1 line 10: `steps` gradient steps on the reward loss; with a `patience` (PAL), until the loss of a
-    held-out fifth (in eval mode, as the policy sees r) stops falling; s_abs counts with --absorbing."""
+    held-out fifth (in eval mode, as the policy sees r) stops falling."""
     holdout = torch.zeros_like(agent_mask)  # [N, H]; none: fit on all, take all `steps`
     if patience:
         holdout = torch.rand(agent_mask.shape, device=agent_mask.device) < 0.2
@@ -611,9 +590,6 @@ def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa,
     # gathered once an update: each boolean-mask gather is a host sync
     fit = reward_inputs(agent_sa, agent_mask & ~holdout, expert_sa, expert_mask & ~holdout, args)
     held_out = reward_inputs(agent_sa, agent_mask & holdout, expert_sa, expert_mask & holdout, args) if patience else {}
-    if args.absorbing:  # s_abs's steps; rollouts run all H steps: ~mask is after an end
-        for inputs, part in [(fit, ~holdout), (held_out, holdout)][: 2 if patience else 1]:
-            inputs["absorbing"] = tuple(int((m & part).sum()) for m in (~agent_mask, expert_absorbing))
     best, since_best = float("inf"), 0
     for step in range(1, steps + 1):
         reward_net.train()
@@ -621,8 +597,6 @@ def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa,
         reward_optimizer.zero_grad()
         loss.backward()
         reward_optimizer.step()
-        if args.absorbing:  # projected: a clamp in the loss would stop it at a bound
-            reward_net.absorbing.data.clamp_(-10, 10)
         if patience:
             reward_net.eval()
             with torch.no_grad():
@@ -673,7 +647,7 @@ def write_csv(path: str, rows: list) -> None:
 # what a resumed run shares with the original (--iterations may grow)
 RUN_IDENTITY = ("env", "dataset", "dataset_path", "expert_dataset_path", "num_expert_trajs", "seed", "leader",
                 "world_model_path", "rollout_batch_size", "rollout_length", "model_retain_iterations", "reward_horizon",
-                "absorbing", "reward_tau")
+                "reward_tau")
 
 
 def load_checkpoint(path: str, args: Args) -> dict:
@@ -789,7 +763,7 @@ if __name__ == "__main__":
     obs_dim, act_dim = dataset["observations"].shape[1], dataset["actions"].shape[1]
     expert_path = find_dataset(args.env, "expert", args.data_dir, args.expert_dataset_path)
     demos = load_expert_trajectories(expert_path, env_id, args.num_expert_trajs, args.reward_horizon)
-    expert_obs, expert_act, expert_mask, expert_absorbing = (torch.as_tensor(x, device=device) for x in demos)
+    expert_obs, expert_act, expert_mask = (torch.as_tensor(x, device=device) for x in demos)
     expert_sa = torch.cat([expert_obs, expert_act], -1)  # [N, H, obs_dim + act_dim]
     print(f"data {dataset_path}: {len(dataset['observations'])} transitions; expert {expert_path}: "
           f"{args.num_expert_trajs} trajectories, {expert_mask.sum().item()} steps used")
@@ -850,7 +824,7 @@ if __name__ == "__main__":
             agent_sa, agent_mask = torch.cat([agent["observations"], agent["actions"]], -1), agent["mask"]  # [N, H, d]
             if args.leader == "pal":  # follower: refit on the newest rollouts
                 reward_info = update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask,
-                                            args.reward_steps, args.reward_patience, args, expert_absorbing)
+                                            args.reward_steps, args.reward_patience, args)
             else:  # leader: a few steps on all rollouts so far
                 agent_history.append((agent_sa, agent_mask))
                 history_sa, history_mask = (torch.cat(x) for x in zip(*agent_history))  # [updates * N, H, ...]
@@ -858,7 +832,7 @@ if __name__ == "__main__":
                 expert_rows = agent_rows % len(expert_sa)  # history row j started from expert j % N
                 reward_info = update_reward(reward_net, reward_optimizer, history_sa[agent_rows],
                                             history_mask[agent_rows], expert_sa[expert_rows], expert_mask[expert_rows],
-                                            args.reward_steps, None, args, expert_absorbing[expert_rows])
+                                            args.reward_steps, None, args)
             move_average(sac_reward, reward_net, args.reward_tau)
         reward_time = device_time(device) - iteration_start
 
@@ -892,7 +866,6 @@ if __name__ == "__main__":
         logged = {f"losses/{k}": v for k, v in sac_info.items()}
         logged.update({"losses/reward_loss": reward_info["reward_loss"], "reward/agent_mean": reward_info["agent_mean"],
                        "reward/expert_mean": reward_info["expert_mean"], "reward/steps": reward_info["steps"],
-                       "reward/absorbing": reward_net.absorbing.item() if args.absorbing else 0.0,
                        "model/penalty_mean": kept["penalties"].mean(),
                        "model/rollout_steps_mean": branch["mask"].float().sum(1).mean()})
         logged = {k: float(v) for k, v in logged.items()}

@@ -226,8 +226,7 @@ class Setup:
         self.batch = dict(observations=torch.randn(256, obs_dim, device=device),
                           actions=torch.rand(256, act_dim, device=device) * 2 - 1,
                           next_observations=torch.randn(256, obs_dim, device=device),
-                          rewards=torch.randn(256, device=device), dones=torch.zeros(256, device=device),
-                          absorbing_reward=torch.zeros((), device=device))
+                          rewards=torch.randn(256, device=device), dones=torch.zeros(256, device=device))
         f_actor = mlp_flops([obs_dim, hidden, hidden, hidden, 2 * act_dim], 256)
         f_critic = 2 * mlp_flops([obs_dim + act_dim, hidden, hidden, hidden, 1], 256)  # both critics
         # forward F, backward 2F (1F where only input gradients are needed): the target (actor + target critics),

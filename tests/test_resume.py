@@ -225,16 +225,16 @@ def test_resume_checks_the_world_model_and_the_shapes_it_restores(tmp_path, name
                                ("reward_horizon", 30, "--reward-horizon 20, not 30"),
                                ("env", "walker2d", "--env hopper, not walker2d"),
                                ("expert_dataset_path", "e.hdf5", "--expert-dataset-path None, not e.hdf5"),
-                               # the reward net's parameters and optimizer groups differ
-                               ("absorbing", True, "--absorbing False, not True")]:
+                               # SAC's reward net: a copy or the net itself
+                               ("reward_tau", 0.5, "--reward-tau 1.0, not 0.5")]:
         with pytest.raises(SystemExit, match=needle):
             script.load_checkpoint(path, replace(args, **{key: value}))
-    # a run from before --absorbing existed ran without it
-    older = dict(variant=f"{name}.py", args={k: v for k, v in asdict(args).items() if k != "absorbing"})
+    # a run from before --reward-tau existed ran without it: the default
+    older = dict(variant=f"{name}.py", args={k: v for k, v in asdict(args).items() if k != "reward_tau"})
     torch.save(older, path)
     assert script.load_checkpoint(path, args)["args"] == older["args"]
-    with pytest.raises(SystemExit, match="--absorbing False, not True"):
-        script.load_checkpoint(path, replace(args, absorbing=True))
+    with pytest.raises(SystemExit, match="--reward-tau 1.0, not 0.5"):
+        script.load_checkpoint(path, replace(args, reward_tau=0.5))
 
 
 def test_resumed_wall_time_continues_from_the_checkpoint(data_flags, tmp_path):

@@ -19,16 +19,13 @@ def fixed_trajectories(n=8, horizon=25, dim=14, seed=0):
 
 
 class Fixed:
-    """A fixed reward r(s, a) = fn(sa), called as the losses call a reward net; r(s_abs) = `absorbing`."""
+    """A fixed reward r(s, a) = fn(sa), called as the losses call a reward net."""
 
-    def __init__(self, fn, absorbing=0.0):
-        self.fn, self.absorbing = fn, torch.tensor(absorbing)
+    def __init__(self, fn):
+        self.fn = fn
 
     def __call__(self, sa):
         return self.fn(sa)
-
-    def absorbing_reward(self):
-        return self.absorbing
 
 
 def loss_of(module, net, agent, agent_mask, expert, expert_mask, args):
@@ -352,122 +349,3 @@ def test_a_pal_reward_update_gathers_its_inputs_once_not_per_step(module, monkey
         counts[steps] = {e.key: e.count for e in profile.key_averages()}
     assert counts[2]["aten::nonzero"] == counts[6]["aten::nonzero"] > 0  # no gather per step
     assert built == ([1, 1] * 2 if hasattr(module, "rank_targets") else [])  # targets: fit and held out, per update
-
-
-# ---- the absorbing state (--absorbing): s_abs's steps at one learned scalar r_abs ----
-@pytest.mark.parametrize("module", [ml, rank, ml_rank])
-def test_with_absorbing_is_the_mean_with_the_repeated_rows(module):
-    values, x = torch.randn(7), torch.tensor(2.5)
-    torch.testing.assert_close(module.with_absorbing(values, x, 3), torch.cat([values, x.repeat(3)]).mean())
-    assert torch.equal(module.with_absorbing(values, x, 0), values.mean())  # none: the plain mean, bit for bit
-
-
-@pytest.mark.parametrize("module", [ml, rank, ml_rank])
-def test_absorbing_steps_enter_each_loss_as_unmixed_rows_of_r_abs(module):
-    """Counted s_abs steps give the loss of explicit rows whose reward is r_abs, added to the agent's and the expert's
-    steps and never mixed."""
-    agent, agent_mask, expert, expert_mask = fixed_trajectories()
-    args = module.Args()
-    net = Fixed(lambda sa: sa[:, 0] + 0.1 * sa[:, 1], absorbing=-1.5)
-    inputs = module.reward_inputs(agent, agent_mask, expert, expert_mask, args)
-    s_abs = torch.zeros(1, agent.shape[-1])
-    s_abs[0, 0] = -1.5  # a row the fixed reward maps to r_abs
-    explicit = dict(inputs, agent=torch.cat([inputs["agent"], s_abs.expand(30, -1)]),
-                    expert=torch.cat([inputs["expert"], s_abs.expand(4, -1)]))
-    counted = dict(inputs, absorbing=(30, 4))
-    torch.testing.assert_close(module.reward_loss(net, counted, args)[0], module.reward_loss(net, explicit, args)[0])
-    plain = module.reward_loss(net, inputs, args)[0]
-    assert not torch.isclose(plain, module.reward_loss(net, counted, args)[0])
-
-
-def r_abs_gradient(module, r_abs, agent_mask, expert_mask, expert_absorbing, agent, expert):
-    """d loss / d r_abs of a variant's loss at this r_abs, the rest of the reward fixed."""
-    args = module.Args(absorbing=True)
-    net = Fixed(lambda sa: sa[:, 0] + 0.1 * sa[:, 1], absorbing=r_abs)
-    net.absorbing.requires_grad_(True)
-    inputs = module.reward_inputs(agent, agent_mask, expert, expert_mask, args)
-    inputs["absorbing"] = int((~agent_mask).sum()), int(expert_absorbing.sum())
-    module.reward_loss(net, inputs, args)[0].backward()
-    return net.absorbing.grad.item()
-
-
-@pytest.mark.parametrize("module, optimum", [(ml, 0.0), (rank, 0.0), (ml_rank, -3.0)])
-def test_r_abs_is_least_at_the_agents_level_where_the_expert_never_ends(module, optimum):
-    """Only the agent ends: the loss is least at r_abs = the agent's optimum, ML's and Rank's 0, ML + Rank's -3 (its ML
-    term pulls the agent's level down by levels / (2 rank_coef)): ending an episode pays what the agent's level does."""
-    agent, agent_mask, expert, expert_mask = fixed_trajectories()
-    no_end = torch.zeros_like(expert_mask)
-    assert r_abs_gradient(module, optimum, agent_mask, expert_mask, no_end, agent, expert) == pytest.approx(0, abs=1e-6)
-    assert r_abs_gradient(module, optimum + 0.5, agent_mask, expert_mask, no_end, agent, expert) > 1e-3
-    assert r_abs_gradient(module, optimum - 0.5, agent_mask, expert_mask, no_end, agent, expert) < -1e-3
-
-
-def test_r_abs_of_rank_weighs_the_agents_and_the_experts_absorbing_steps():
-    """An expert that ends too: Rank's r_abs is least at the mean of the two levels' targets, 0 and k, each weighted
-    by its level's share of absorbing rows."""
-    agent, agent_mask, expert, expert_mask = fixed_trajectories()
-    expert_mask[:4, 15:] = False  # half the demonstrations end at a terminal after 15 steps
-    n_a, n_e = (~agent_mask).sum().item(), (~expert_mask).sum().item()
-    w_a, w_e = n_a / agent_mask.numel(), n_e / expert_mask.numel()
-    optimum = rank.Args().rank_k * w_e / (w_a + w_e)
-    gradient = r_abs_gradient(rank, optimum, agent_mask, expert_mask, ~expert_mask, agent, expert)
-    assert 1 < optimum < 9 and gradient == pytest.approx(0, abs=1e-6)
-
-
-def absorbing_net(module, r_abs, args, seed=0):
-    """A reward net with r_abs, and its optimizer as the main loop makes it (r_abs in its own group)."""
-    torch.manual_seed(seed)
-    net = module.RewardNet(14, 0, absorbing=True)
-    with torch.no_grad():
-        net.absorbing.fill_(r_abs)
-    optimizer = torch.optim.Adam([dict(params=list(net.net.parameters())),
-                                  dict(params=[net.absorbing], lr=module.ABSORBING_LR, weight_decay=0.0)],
-                                 lr=args.reward_lr, weight_decay=args.reward_weight_decay)
-    return net, optimizer
-
-
-def test_update_reward_counts_the_agents_steps_after_its_end_and_the_experts_after_a_terminal():
-    """Rank's r_abs comes to the optimum of these counts (the agent's ~mask, the expert's terminal padding) at its own
-    learning rate: at --reward-lr it would move 0.005 an update at most."""
-    agent, agent_mask, expert, expert_mask = fixed_trajectories(n=4, horizon=12)
-    expert_mask[:2, 8:] = False
-    n_a, n_e = (~agent_mask).sum().item(), (~expert_mask).sum().item()
-    optimum = 10 * (n_e / expert_mask.numel()) / (n_a / agent_mask.numel() + n_e / expert_mask.numel())
-    args = rank.Args(absorbing=True)
-    net, optimizer = absorbing_net(rank, optimum - 1.5, args)
-    rank.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 300, None, args, ~expert_mask)
-    assert 1 < optimum < 9 and net.absorbing_reward().item() == pytest.approx(optimum, abs=0.2)
-
-
-def test_r_abs_stays_in_the_clamp_and_leaves_its_bound():
-    """Eq. 3 alone has no minimum: r_abs runs to -10 and stops there; with the l2 term (optimum 0) it comes back, which
-    a clamp inside the loss (zero gradient at the bound) would not let it."""
-    agent, agent_mask, expert, expert_mask = fixed_trajectories(n=4, horizon=12)
-    no_end = torch.zeros_like(expert_mask)
-    net, optimizer = absorbing_net(ml, -9.5, ml.Args())
-    ml.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 100, None,
-                     ml.Args(absorbing=True, reward_l2=0.0), no_end)
-    assert net.absorbing_reward().item() == -10.0
-    ml.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 100, None, ml.Args(absorbing=True), no_end)
-    assert net.absorbing_reward().item() > -9.5
-
-
-@pytest.mark.parametrize("module", [ml, rank, ml_rank])
-def test_absorbing_changes_nothing_where_nothing_ends(module):
-    """No agent rollout and no demonstration ends: with --absorbing, PAL's update is bit for bit the one without, and
-    r_abs stays where it was."""
-    agent, _, expert, expert_mask = fixed_trajectories(n=4, horizon=12)
-    agent_mask = torch.ones_like(expert_mask)
-    nets = []
-    for absorbing in (False, True):
-        args = module.Args(absorbing=absorbing)
-        torch.manual_seed(0)
-        net = module.RewardNet(14, 0, absorbing=absorbing)
-        optimizer = torch.optim.Adam(net.parameters(), lr=args.reward_lr, weight_decay=args.reward_weight_decay)
-        torch.manual_seed(1)
-        module.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 20, 3, args,
-                             torch.zeros_like(expert_mask))
-        nets.append(net)
-    off, on = nets
-    assert all(torch.equal(a, b) for a, b in zip(off.net.state_dict().values(), on.net.state_dict().values()))
-    assert on.absorbing_reward().item() == 0.0

@@ -350,7 +350,7 @@ def test_benchmark_onednn_route_runs_pytorchs_math_on_onednn(monkeypatch):
                       for m in (actor.parameters(), qf.parameters(), [log_alpha])]
         batch = dict(observations=torch.randn(256, 11), actions=torch.rand(256, 3) * 2 - 1,
                      next_observations=torch.randn(256, 11), rewards=torch.randn(256),
-                     dones=(torch.rand(256) < 0.1).float(), absorbing_reward=torch.zeros(()))
+                     dones=(torch.rand(256) < 0.1).float())
         model = v.GaussianEnsemble(11, 3, num_members=7).eval().requires_grad_(False)
         ensemble = wm.GaussianEnsemble(11, 3, num_members=7)
         wm_batch = torch.randn(7, 256, 11), torch.randn(7, 256, 3), 0.1 * torch.randn(7, 256, 11)

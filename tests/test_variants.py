@@ -194,7 +194,7 @@ def random_sac_batch(n, dones=None):
     """n random hopper-shaped transitions; without `dones`, a random tenth terminal (drawn last)."""
     batch = dict(observations=torch.randn(n, 11), actions=torch.rand(n, 3) * 2 - 1,
                  next_observations=torch.randn(n, 11),
-                 rewards=torch.randn(n), absorbing_reward=torch.zeros(()))
+                 rewards=torch.randn(n))
     batch["dones"] = (torch.rand(n) < 0.1).float() if dones is None else dones
     return batch
 
@@ -267,24 +267,20 @@ def test_sac_critic_fits_the_soft_bellman_target_of_the_smaller_twin(variant):
     torch.testing.assert_close(qf(batch["observations"], batch["actions"]), target.expand(2, -1), rtol=0, atol=0.05)
 
 
-@pytest.mark.parametrize("absorbing_reward", [0.0, 2.0])
-def test_sac_critic_loss_is_the_soft_bellman_error_written_out(variant, absorbing_reward):
-    """qf_loss = sum over the twins of mean_B (Q_i(s, a) - y)^2, y = r + gamma ((1 - d) (min_i Q'_i(s', a') - alpha log
-    pi(a'|s')) + d r_abs / (1 - gamma)), a' ~ pi(s'), at alpha = e^0.5: the same noise drawn by hand (the first draw
-    of the update). r_abs = 0 without --absorbing; with it, an ended transition goes to s_abs, worth r_abs forever."""
+def test_sac_critic_loss_is_the_soft_bellman_error_written_out(variant):
+    """qf_loss = sum over the twins of mean_B (Q_i(s, a) - y)^2, y = r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log
+    pi(a'|s')), a' ~ pi(s'), at alpha = e^0.5: the same noise drawn by hand (the first draw of the update)."""
     torch.manual_seed(0)
     actor, qf, qf_target = sac_networks(variant)
     log_alpha = torch.full((1,), 0.5, requires_grad=True)
     optimizers = [torch.optim.Adam(m, lr=0.0) for m in (actor.parameters(), qf.parameters(), [log_alpha])]
     batch = random_sac_batch(64, dones=(torch.arange(64) % 4 == 0).float())
-    batch["absorbing_reward"] = torch.tensor(absorbing_reward)
     args = variant.Args()
     with torch.no_grad():
         torch.manual_seed(1)
         next_act, next_log_prob = actor.sample(batch["next_observations"])
         soft_value = qf_target(batch["next_observations"], next_act).min(0).values - np.exp(0.5) * next_log_prob
-        absorbing_value = absorbing_reward / (1 - args.gamma)
-        y = batch["rewards"] + args.gamma * ((1 - batch["dones"]) * soft_value + batch["dones"] * absorbing_value)
+        y = batch["rewards"] + args.gamma * (1 - batch["dones"]) * soft_value
         expected = ((qf(batch["observations"], batch["actions"]) - y) ** 2).mean(1).sum()
     torch.manual_seed(1)
     info = variant.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, args, -3.0)
@@ -397,14 +393,9 @@ def test_sac_batch_labels_model_rows_with_the_penalty_and_real_rows_without(vari
     j = torch.arange(30)
     buffer.add(dict(observations=torch.stack([-j.float(), torch.zeros(30)], 1), actions=torch.ones(30, 1),
                     next_observations=torch.full((30, 2), 7.0), dones=j % 2 == 0, penalties=0.1 * j))
-    class RewardNet:  # r(s, a) = 2 + a + s[1]: 2 on dataset rows, 3 on model rows (s'[1] = 7); r(s_abs) = 4
-        def __call__(self, sa):
-            return 2.0 + sa[:, 2] + sa[:, 1]
+    def reward_net(sa):  # r(s, a) = 2 + a + s[1]: 2 on dataset rows, 3 on model rows (s'[1] = 7)
+        return 2.0 + sa[:, 2] + sa[:, 1]
 
-        def absorbing_reward(self):
-            return torch.tensor(4.0)
-
-    reward_net = RewardNet()
     torch.manual_seed(0)
     batch = variant.sac_batch(dataset, buffer, reward_net, 64, 8, penalty_coef=5.0)
     marker = batch["observations"][:, 0]
@@ -415,7 +406,6 @@ def test_sac_batch_labels_model_rows_with_the_penalty_and_real_rows_without(vari
     torch.testing.assert_close(batch["rewards"][8:], 3.0 - 5.0 * 0.1 * model.float())  # r - lambda U
     torch.testing.assert_close(batch["dones"], torch.cat([(real % 3 == 0).float(), (model % 2 == 0).float()]))
     assert len(set(model.tolist())) > 10  # drawn across the buffer
-    assert batch["absorbing_reward"] == 4.0  # for the TD targets of the ended rows
 
 
 def test_evaluation_equals_a_hand_written_rollout(variant):
@@ -447,9 +437,8 @@ def test_evaluation_episodes_end_at_the_time_limit(variant, monkeypatch):
 
 
 def test_expert_trajectories(variant, hopper_expert_file):
-    obs, act, mask, absorbing = variant.load_expert_trajectories(hopper_expert_file, "Hopper-v4", 4, 30)
-    assert obs.shape == (4, 30, 11) and act.shape == (4, 30, 3) and mask.shape == absorbing.shape == (4, 30)
-    assert not (absorbing & mask).any()
+    obs, act, mask = variant.load_expert_trajectories(hopper_expert_file, "Hopper-v4", 4, 30)
+    assert obs.shape == (4, 30, 11) and act.shape == (4, 30, 3) and mask.shape == (4, 30)
     assert mask[:, 0].all() and (obs[~mask] == 0).all()
     lengths = mask.sum(1)
     assert (mask == (np.arange(30) < lengths[:, None])).all()  # real steps first, padding after
@@ -459,15 +448,13 @@ def test_expert_trajectories(variant, hopper_expert_file):
 
 
 def test_expert_trajectories_are_the_files_first_episodes(variant, hopper_file, hopper_episodes):
-    obs, act, mask, absorbing = variant.load_expert_trajectories(hopper_file, "Hopper-v4", 6, 30)
+    obs, act, mask = variant.load_expert_trajectories(hopper_file, "Hopper-v4", 6, 30)
     for i, episode in enumerate(hopper_episodes[:6]):
         n = min(len(episode), 30)
         assert mask[i].sum() == n
-        # the padding after a terminal is s_abs's (--absorbing); an episode cut at the horizon has no padding
-        assert (absorbing[i] == ((np.arange(30) >= n) & bool(episode[-1][4]))).all()
         np.testing.assert_array_equal(obs[i, :n], np.array([step[0] for step in episode[:n]], np.float32))
         np.testing.assert_array_equal(act[i, :n], np.array([step[1] for step in episode[:n]], np.float32))
-    assert (mask.sum(1) < 30).any() and absorbing.any()  # some end early: the split at terminals is exercised
+    assert (mask.sum(1) < 30).any()  # some end early: the split at terminals is exercised
 
 
 def test_expert_trajectories_count_a_last_episode_without_an_end_flag(variant, tmp_path, hopper_episodes):
@@ -475,9 +462,9 @@ def test_expert_trajectories_count_a_last_episode_without_an_end_flag(variant, t
     path = str(write_d4rl(tmp_path / "expert.hdf5", episodes))
     with h5py.File(path, "r+") as f:  # the file stops mid-episode: its last step has neither flag
         f["terminals"][-1], f["timeouts"][-1] = False, False
-    obs, _, mask, absorbing = variant.load_expert_trajectories(path, "Hopper-v4", 3, 1000)  # all of them, exactly
+    obs, _, mask = variant.load_expert_trajectories(path, "Hopper-v4", 3, 1000)  # all of them, exactly
     n = len(episodes[2])
-    assert mask[2].sum() == n and not absorbing[2].any()  # its continuation is unknown: no s_abs
+    assert mask[2].sum() == n
     np.testing.assert_array_equal(obs[2, :n], np.array([step[0] for step in episodes[2]], np.float32))
     with pytest.raises(SystemExit, match="--num-expert-trajs 4 asked for, but the file has only 3 trajectories"):
         variant.load_expert_trajectories(path, "Hopper-v4", 4, 1000)
@@ -500,11 +487,11 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path",
                      hopper_expert_file,
                      "--world-model-path", world_model_file, "--leader", leader, "--output-dir", str(tmp_path), *SMOKE,
-                     # RAL's runs also branch from expert states, and have an absorbing state
-                     *(["--expert-start-ratio", "0.5", "--penalty-members", "elites", "--absorbing"]
+                     # RAL's runs also branch from expert states
+                     *(["--expert-start-ratio", "0.5", "--penalty-members", "elites"]
                        if leader == "ral" else []))
     assert out.returncode == 0, out.stderr[-3000:]
-    assert f"{variant.__name__}.py:" not in out.stderr, out.stderr[-3000:]  # no warning raised by the script's own lines
+    assert f"{variant.__name__}.py:" not in out.stderr, out.stderr[-3000:]  # no warning from the script's own lines
     run_dir, rows = read_progress(tmp_path)
     assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["sac_updates"]) == 20
     assert all(np.isfinite(float(r["normalized_score"])) and np.isfinite(float(r["eval_return"])) for r in rows)
@@ -520,12 +507,8 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     assert {"actor", "qf", "qf_target", "reward_net", "actor_optimizer", "q_optimizer", "alpha_optimizer",
             "reward_optimizer"} <= set(checkpoint)
-    # --absorbing: r(s_abs) is learned (the agent's model rollouts fall), in its own optimizer group
-    assert saved["absorbing"] == (leader == "ral") and ("absorbing" in checkpoint["reward_net"]) == (leader == "ral")
     groups = checkpoint["reward_optimizer"]["param_groups"]
-    assert [g["lr"] for g in groups] == ([1e-4, variant.ABSORBING_LR] if leader == "ral" else [1e-4])
-    if leader == "ral":
-        assert checkpoint["reward_net"]["absorbing"].abs().item() > 0.01
+    assert [(g["lr"], g["weight_decay"]) for g in groups] == [(1e-4, 1e-3)]  # one group: the reward net's
     assert "final normalized score" in out.stdout.strip().splitlines()[-1]
     assert sum(line.startswith("iter ") and "min left" in line for line in out.stdout.splitlines()) == 2
 
@@ -556,7 +539,7 @@ def test_reward_every_expert_starts_and_ral_pairing(tmp_path, hopper_file, hoppe
     assert len(reward_logs) == 3 and reward_logs[1] == reward_logs[0] != reward_logs[2]
     # RAL pairs history row j with expert trajectory j % N: each rollout's row i starts from expert i's first state
     expert = v.load_expert_trajectories(hopper_expert_file, "Hopper-v4", n_trajs, 200)
-    expert_obs, _, expert_mask, _ = (torch.as_tensor(x) for x in expert)
+    expert_obs, _, expert_mask = (torch.as_tensor(x) for x in expert)
     obs_dim = expert_obs.shape[-1]
     for agent_sa, agent_mask in history:
         assert agent_sa.shape[:2] == (n_trajs, 200) and agent_mask[:, 0].all()
@@ -900,11 +883,10 @@ def test_expert_trajectories_split_at_timeouts(variant, tmp_path):
     path = str(write_d4rl(tmp_path / "expert.hdf5", episodes))
     with h5py.File(path, "r") as f:
         assert f["timeouts"][:-1].any()  # time limits inside the file, not only at its end
-    obs, act, mask, absorbing = variant.load_expert_trajectories(path, "Hopper-v4", 8, 10)
+    obs, act, mask = variant.load_expert_trajectories(path, "Hopper-v4", 8, 10)
     for i, episode in enumerate(episodes[:8]):
         n = len(episode)
         assert mask[i].sum() == n <= 7
-        assert (absorbing[i] == ((np.arange(10) >= n) & bool(episode[-1][4]))).all()  # after a timeout: none
         np.testing.assert_array_equal(obs[i, :n], np.array([step[0] for step in episode], np.float32))
         np.testing.assert_array_equal(act[i, :n], np.array([step[1] for step in episode], np.float32))
     assert (~mask).any() and (act[~mask] == 0).all() and (obs[~mask] == 0).all()
@@ -924,18 +906,15 @@ ns = module.__dict__
 exec(compile(tree, path, "exec"), ns)
 calls, batches, update_reward, sac_batch = [], [], ns["update_reward"], ns["sac_batch"]
 
-def recording_update(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args,
-                     expert_absorbing=None):
+def recording_update(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args):
     history = torch.cat([sa for sa, _ in ns["agent_history"]])
     # which history row each is
     rows = [next(j for j in range(len(history)) if torch.equal(history[j], row)) for row in agent_sa]
     paired = [torch.equal(expert_sa[i], ns["expert_sa"][j % len(ns["expert_sa"])]) for i, j in enumerate(rows)]
-    absorbing = ns["expert_absorbing"]  # each row's expert ends (--absorbing) with it
-    ends = [torch.equal(expert_absorbing[i], absorbing[j % len(absorbing)]) for i, j in enumerate(rows)]
-    calls.append(dict(steps=steps, patience=patience, history=len(history), rows=rows, paired=paired, ends=ends,
-                      any_end=bool(expert_absorbing.any())))
-    return update_reward(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args,
-                         expert_absorbing)
+    masks = [torch.equal(expert_mask[i], ns["expert_mask"][j % len(ns["expert_mask"])]) for i, j in enumerate(rows)]
+    calls.append(dict(steps=steps, patience=patience, history=len(history), rows=rows, paired=paired, masks=masks,
+                      any_end=bool((~expert_mask).any())))
+    return update_reward(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args)
 
 def recording_batch(dataset, buffer, reward_net, batch_size, num_real, penalty_coef):
     batches.append((batch_size, num_real))
@@ -951,7 +930,7 @@ def test_ral_reward_steps_pair_each_history_rollout_with_its_expert(tmp_path, ho
                                                                     world_model_file):
     """RAL's reward update, as the main loop calls it: --reward-steps fixed steps (no early stopping) on N rows drawn
     from every rollout so far (not only the first), each paired with the expert trajectory it started from (history
-    row j with expert j % N, its absorbing steps too); SAC's batches hold int(batch_size * real_ratio) dataset rows."""
+    row j with expert j % N, its mask too); SAC's batches hold int(batch_size * real_ratio) dataset rows."""
     n_trajs = 5
     out = subprocess.run([sys.executable, "-c", RECORD_REWARD_UPDATES, "rankirl_rank.py", str(tmp_path / "calls.json"),
                           "--env", "hopper",
@@ -961,15 +940,15 @@ def test_ral_reward_steps_pair_each_history_rollout_with_its_expert(tmp_path, ho
                           "--rollout-batch-size", "32", "--rollout-length", "2", "--eval-every", "4", "--eval-episodes",
                           "1",
                           "--num-expert-trajs", str(n_trajs), "--reward-horizon", "30", "--real-ratio", "0.25",
-                          "--no-cuda", "--absorbing"],
+                          "--no-cuda"],
                          cwd=ROOT, capture_output=True, text=True, timeout=300, env=ONE_THREAD)
     assert out.returncode == 0, out.stderr[-3000:]
     recorded = json.load(open(tmp_path / "calls.json"))
     calls = recorded["calls"]
     assert [c["history"] for c in calls] == [n_trajs, 2 * n_trajs, 3 * n_trajs, 4 * n_trajs]
     assert all(c["steps"] == 5 and c["patience"] is None for c in calls)  # RAL_REWARD_STEPS, fixed
-    assert all(len(c["rows"]) == n_trajs and all(c["paired"]) and all(c["ends"]) for c in calls)
-    assert any(c["any_end"] for c in calls)  # some demonstrations end at a terminal within the horizon
+    assert all(len(c["rows"]) == n_trajs and all(c["paired"]) and all(c["masks"]) for c in calls)
+    assert any(c["any_end"] for c in calls)  # some demonstrations end within the horizon: the masks differ
     assert max(j for c in calls for j in c["rows"]) >= n_trajs  # later rollouts are drawn too
     assert recorded["batches"] == [[256, 64]]
 
