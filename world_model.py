@@ -374,7 +374,7 @@ def fit_world_model(model: GaussianEnsemble, data: dict, args: Args, device,
     # raw MSEs differ across envs: also as a share of the targets' variance (the mean-only predictor's MSE)
     target_variance = delta[holdout].var(0, unbiased=False).mean().item()
     return dict(holdout_mse=best_mse.tolist(), epochs=epoch, train_nll=history, holdout_size=num_holdout,
-                holdout_target_variance=target_variance)
+                holdout_target_variance=target_variance, minutes=(time.time() - start) / 60)  # resumed parts too
 
 
 def save_world_model(path: str, model: GaussianEnsemble, **info) -> None:
@@ -441,7 +441,6 @@ if __name__ == "__main__":
     config = dict(obs_dim=obs_dim, act_dim=act_dim, num_members=args.num_members, num_elites=args.num_elites,
                   hidden_dim=args.hidden_dim, num_layers=args.num_layers, input_clip=args.input_clip)
     model = GaussianEnsemble(**config).to(device)
-    start = time.time()
     state_path = training_state_path(save_path)
     os.makedirs(os.path.dirname(os.path.abspath(save_path)), exist_ok=True)
     result = fit_world_model(model, data, args, device, writer, state_path, stop_on_signals())
@@ -457,6 +456,6 @@ if __name__ == "__main__":
     if os.path.exists(state_path):  # finished: nothing left to resume
         os.remove(state_path)
     writer.close()
-    print(f"trained {result['epochs']} epochs in {(time.time() - start) / 60:.1f} min; elites {model.elites.tolist()} "
+    print(f"trained {result['epochs']} epochs in {result['minutes']:.1f} min; elites {model.elites.tolist()} "
           f"holdout mse {np.mean(elite_mse):.5f} ({', '.join(f'{m:.5f}' for m in elite_mse)}), "
           f"{np.mean(elite_mse) / result['holdout_target_variance']:.1%} of the targets' variance; saved {save_path}")

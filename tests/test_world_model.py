@@ -486,10 +486,14 @@ def test_a_stopped_or_crashed_fit_resumes_to_the_same_weights(tmp_path, hopper_f
             small_fit(data, state_path, args, stop, StopAt(5, stop, crash=True))
     else:  # a signal in epoch 3: the state is saved after it
         assert small_fit(data, state_path, args, stop, StopAt(3, stop))[1] is None
-    assert torch.load(state_path, weights_only=True)["epoch"] == (4 if crash else 3)
+    state = torch.load(state_path, weights_only=True)
+    assert state["epoch"] == (4 if crash else 3)
+    state["elapsed"] += 600  # as if the epochs before the stop had taken 10 min
+    torch.save(state, state_path)
 
     resumed, result = small_fit(data, state_path, args)
     assert result["epochs"] == whole_result["epochs"] == 7
+    assert result["minutes"] >= 10 > whole_result["minutes"]  # the training time counts the part before the stop
     assert result["train_nll"] == whole_result["train_nll"] and result["holdout_mse"] == whole_result["holdout_mse"]
     for k, v in whole.state_dict().items():
         assert torch.equal(resumed.state_dict()[k], v), k
