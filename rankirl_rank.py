@@ -103,14 +103,13 @@ class Args:
     """reward net Adam weight decay"""
     reward_horizon: int = 200
     """steps of each expert trajectory and agent rollout in a reward update"""
-    leader: Literal["pal", "ral"] = "pal"
-    """pal: the reward follows, refit on the newest rollouts; ral: it leads, steps on all rollouts so far"""
     reward_every: int = 1
     """iterations between reward updates"""
-    reward_steps: Annotated[Optional[int], PER_TASK] = None
-    """gradient steps per reward update: pal's cap; ral's count"""
+    # more moved the reward too far (ML: to the clamp; ranking: dips)
+    reward_steps: int = 10
+    """gradient steps per reward update at most: the cap of its early-stopped refit on the newest rollouts"""
     reward_patience: int = 3
-    """pal: stop after this many steps without a lower held-out loss; 0: no holdout, all steps"""
+    """stop after this many steps without a lower held-out loss; 0: no holdout, all steps"""
     reward_tau: float = 1.0
     """SAC's reward: a Polyak average of the reward net, moved this share to it per update; 1: the net"""
     rank_k: float = 10.0
@@ -154,8 +153,6 @@ TASK_DEFAULTS = {
 }
 TASK_DEFAULTS |= {(env, "expert"): TASK_DEFAULTS[(env, "medium-expert")] for env, _ in list(TASK_DEFAULTS)}
 TASK_DEFAULTS |= {(env, "random"): TASK_DEFAULTS[(env, "medium-replay")] for env, _ in list(TASK_DEFAULTS)}
-PAL_REWARD_STEPS = 10  # PAL's cap, stopping early: more moved the reward too far (ML: to the clamp; ranking: dips)
-RAL_REWARD_STEPS = 5  # a leader's few, fixed steps
 
 
 def resolve(args: Args) -> Args:
@@ -164,8 +161,6 @@ def resolve(args: Args) -> Args:
     args.rollout_length = rollout_length if args.rollout_length is None else args.rollout_length
     args.penalty_coef = penalty_coef if args.penalty_coef is None else args.penalty_coef
     args.penalty = args.penalty or penalty
-    if args.reward_steps is None:
-        args.reward_steps = PAL_REWARD_STEPS if args.leader == "pal" else RAL_REWARD_STEPS
     args.eval_env_id = args.eval_env_id or ENV_IDS[args.env]
     flag = {k: f"--{k.replace('_', '-')} {v}" for k, v in asdict(args).items()}
     counts = ("num_expert_trajs", "rollout_batch_size", "rollout_length", "model_retain_iterations", "iterations",
@@ -607,7 +602,7 @@ def reward_loss(reward_net: RewardNet, inputs: dict, args) -> tuple:
 
 def update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps: int,
                   patience: Optional[int], args) -> dict:
-    """Alg. 1 line 10: `steps` gradient steps on the reward loss; with a `patience` (PAL), until the loss of a
+    """Alg. 1 line 10: `steps` gradient steps on the reward loss; with a `patience`, until the loss of a
     held-out fifth (in eval mode, as the policy sees r) stops falling."""
     holdout = torch.zeros_like(agent_mask)  # [N, H]; none: fit on all, take all `steps`
     if patience:
@@ -672,7 +667,7 @@ def write_csv(path: str, rows: list) -> None:
 
 
 # what a resumed run shares with the original (--iterations may grow)
-RUN_IDENTITY = ("env", "dataset", "dataset_path", "expert_dataset_path", "num_expert_trajs", "seed", "leader",
+RUN_IDENTITY = ("env", "dataset", "dataset_path", "expert_dataset_path", "num_expert_trajs", "seed",
                 "world_model_path", "rollout_batch_size", "rollout_length", "model_retain_iterations", "reward_horizon",
                 "reward_tau")
 
@@ -685,6 +680,9 @@ def load_checkpoint(path: str, args: Args) -> dict:
     if checkpoint["variant"] != os.path.basename(__file__):
         raise SystemExit(f"error: {path} is a run of {checkpoint['variant']}, not {os.path.basename(__file__)}; "
                          "resume it with that script")
+    if checkpoint["args"].get("leader", "pal") != "pal":  # an older run's reward as leader
+        raise SystemExit(f"error: {path} was run with --leader ral, which this version no longer has "
+                         "(git history has it)")
     for key in RUN_IDENTITY:
         saved = checkpoint["args"].get(key, getattr(Args, key))  # newer than the run: its default
         if saved != getattr(args, key):
@@ -703,8 +701,8 @@ def save_run(path: str, modules: dict, log_alpha, buffer: ModelBuffer, device, *
     os.replace(path + ".tmp", path)
 
 
-def restore_run(checkpoint: dict, modules: dict, log_alpha, buffer: ModelBuffer, device) -> tuple:
-    """save_run's state back in place. -> (RAL's rollout history, the last reward update's figures) on `device`"""
+def restore_run(checkpoint: dict, modules: dict, log_alpha, buffer: ModelBuffer, device) -> dict:
+    """save_run's state back in place. -> the last reward update's figures, on `device`"""
     for name, module in modules.items():
         capturable = [group["capturable"] for group in getattr(module, "param_groups", [])]
         module.load_state_dict(checkpoint[name])
@@ -720,15 +718,13 @@ def restore_run(checkpoint: dict, modules: dict, log_alpha, buffer: ModelBuffer,
     random.setstate(checkpoint["rng"]["random"])
     if device.type == "cuda" and checkpoint["rng"]["cuda"] is not None:  # a CPU run's: CUDA's seed
         torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
-    agent_history = [(sa.to(device), mask.to(device)) for sa, mask in checkpoint["agent_history"]]
-    return agent_history, {k: v.to(device) if torch.is_tensor(v) else v for k, v in checkpoint["reward_info"].items()}
+    return {k: v.to(device) if torch.is_tensor(v) else v for k, v in checkpoint["reward_info"].items()}
 
 
 def defaults_help() -> str:
     """--help's top: the defaults resolve() fills in."""
     tasks = "\n".join(f"  {env} {data}: {h}, {lam}, {u}" for (env, data), (h, lam, u) in sorted(TASK_DEFAULTS.items()))
     return (f"{__doc__.splitlines()[0]}\n\nper task: --rollout-length, --penalty-coef, --penalty\n{tasks}\n"
-            f"--reward-steps {PAL_REWARD_STEPS} with --leader pal, {RAL_REWARD_STEPS} with ral\n"
             f"--eval-env-id: the --env's, {', '.join(ENV_IDS.values())}")
 
 
@@ -823,10 +819,9 @@ if __name__ == "__main__":
     networks |= dict(sac_reward=sac_reward) if sac_reward is not reward_net else {}
     modules = dict(**networks, actor_optimizer=actor_optimizer, q_optimizer=q_optimizer,
                    alpha_optimizer=alpha_optimizer, reward_optimizer=reward_optimizer)
-    agent_history = []  # RAL's reward learns from every agent rollout so far
     progress, start_time, sac_updates, first_iteration, last_saved = [], time.time(), 0, 1, None
     if checkpoint is not None:
-        agent_history, reward_info = restore_run(checkpoint, modules, log_alpha, buffer, device)
+        reward_info = restore_run(checkpoint, modules, log_alpha, buffer, device)
         progress, sac_updates, last_saved = checkpoint["progress"], checkpoint["sac_updates"], checkpoint["iteration"]
         first_iteration, start_time = last_saved + 1, time.time() - checkpoint["wall_time_s"]
         print(f"resumed {run_dir} after iteration {last_saved}")
@@ -840,7 +835,7 @@ if __name__ == "__main__":
                               args, target_entropy)
         return info
 
-    print(f"{run_name}: h {args.rollout_length}, {args.penalty} x {args.penalty_coef}, {args.leader}; logs: {run_dir}")
+    print(f"{run_name}: h {args.rollout_length}, {args.penalty} x {args.penalty_coef}; logs: {run_dir}")
 
     for iteration in range(first_iteration, args.iterations + 1):
         iteration_start = time.time()
@@ -849,17 +844,8 @@ if __name__ == "__main__":
             agent = rollout(actor, model, expert_obs[:, 0], args.reward_horizon, done_fn, args.penalty,
                             args.bf16_rollouts)
             agent_sa, agent_mask = torch.cat([agent["observations"], agent["actions"]], -1), agent["mask"]  # [N, H, d]
-            if args.leader == "pal":  # follower: refit on the newest rollouts
-                reward_info = update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask,
-                                            args.reward_steps, args.reward_patience, args)
-            else:  # leader: a few steps on all rollouts so far
-                agent_history.append((agent_sa, agent_mask))
-                history_sa, history_mask = (torch.cat(x) for x in zip(*agent_history))  # [updates * N, H, ...]
-                agent_rows = torch.randint(len(history_sa), (len(expert_sa),), device=device)
-                expert_rows = agent_rows % len(expert_sa)  # history row j started from expert j % N
-                reward_info = update_reward(reward_net, reward_optimizer, history_sa[agent_rows],
-                                            history_mask[agent_rows], expert_sa[expert_rows], expert_mask[expert_rows],
-                                            args.reward_steps, None, args)
+            reward_info = update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask,
+                                        args.reward_steps, args.reward_patience, args)  # PAL: the reward follows
             move_average(sac_reward, reward_net, args.reward_tau)
         reward_time = device_time(device) - iteration_start
 
@@ -929,8 +915,7 @@ if __name__ == "__main__":
 
         if stop_requests or iteration % args.save_every == 0 or iteration == args.iterations:
             save_run(checkpoint_path, modules, log_alpha, buffer, device, iteration=iteration, sac_updates=sac_updates,
-                     progress=progress, wall_time_s=time.time() - start_time, reward_info=reward_info,
-                     agent_history=agent_history, args=flags)
+                     progress=progress, wall_time_s=time.time() - start_time, reward_info=reward_info, args=flags)
             last_saved = iteration
         if stop_requests:
             given = " ".join(a for a in sys.argv[1:] if a not in ("--resume", args.resume))

@@ -428,7 +428,7 @@ def reference_iteration(s: Setup, args: Args, progress: Progress, tag: str) -> t
                           args.bf16_rollouts)
         # the cap of its steps, without the early stop whose step count depends on the data
         v.update_reward(reward_net, reward_optimizer, torch.cat([agent["observations"], agent["actions"]], -1),
-                        agent["mask"], expert_sa, expert_mask, v.PAL_REWARD_STEPS, None, s.sac_args)
+                        agent["mask"], expert_sa, expert_mask, s.sac_args.reward_steps, None, s.sac_args)
 
     def rollouts():
         start = time.perf_counter()
@@ -444,7 +444,7 @@ def reference_iteration(s: Setup, args: Args, progress: Progress, tag: str) -> t
             info = s.sac_update(batch, optimizers)
         return info
 
-    phase("reward_s", f"agent rollouts and {v.PAL_REWARD_STEPS} reward steps", reward)
+    phase("reward_s", f"agent rollouts and {s.sac_args.reward_steps} reward steps", reward)
     phase("rollout_s", f"rollouts, {len(s.starts)} x {s.horizon}" + (" in bf16" if args.bf16_rollouts else ""),
           rollouts, lambda t: f"{t:.1f} s, the rollouts alone {alone['s']:.1f} s "
                               f"({transitions / alone['s']:,.0f} transitions/s)")

@@ -49,20 +49,19 @@ def only_run_dir(root):
 
 @pytest.fixture(scope="module")
 def unbroken(data_flags, tmp_path_factory):
-    """The reference: 4 iterations of the RAL rank variant (RAL keeps state across iterations: the rollout history)."""
+    """The reference: 4 iterations of the rank variant (early stopping draws a held-out fifth each reward update)."""
     root = tmp_path_factory.mktemp("unbroken")
-    out = run("rankirl_rank.py", *data_flags, "--leader", "ral", "--iterations", "4", "--output-dir", str(root))
+    out = run("rankirl_rank.py", *data_flags, "--iterations", "4", "--output-dir", str(root))
     assert out.returncode == 0, out.stderr[-2000:]
     return rows_without_timing(only_run_dir(root))
 
 
 def test_stopped_and_resumed_run_equals_the_unbroken_run(data_flags, unbroken, tmp_path):
-    out = run("rankirl_rank.py", *data_flags, "--leader", "ral", "--iterations", "2", "--output-dir", str(tmp_path))
+    out = run("rankirl_rank.py", *data_flags, "--iterations", "2", "--output-dir", str(tmp_path))
     assert out.returncode == 0, out.stderr[-2000:]
     run_dir = only_run_dir(tmp_path)
     assert len(rows_without_timing(run_dir)) == 2
-    out = run("rankirl_rank.py", *data_flags, "--leader", "ral", "--iterations", "4", "--output-dir", str(tmp_path),
-              "--resume", run_dir)
+    out = run("rankirl_rank.py", *data_flags, "--iterations", "4", "--output-dir", str(tmp_path), "--resume", run_dir)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "resumed" in out.stdout
     assert rows_without_timing(run_dir) == unbroken
@@ -71,9 +70,9 @@ def test_stopped_and_resumed_run_equals_the_unbroken_run(data_flags, unbroken, t
 
 @pytest.mark.parametrize("script, flags", [("rankirl_ml.py", []), ("rankirl_ml_rank.py", []),
                                            ("rankirl_rank.py", ["--reward-tau", "0.5"])])
-def test_pal_runs_of_the_other_scripts_resume_exactly(data_flags, tmp_path, script, flags):
-    """The default leader (PAL: early stopping draws a held-out fifth each update) and the other two scripts; and
-    SAC's averaged reward (--reward-tau), which the checkpoint holds beside the reward net."""
+def test_runs_of_the_other_scripts_resume_exactly(data_flags, tmp_path, script, flags):
+    """The other two scripts, and SAC's averaged reward (--reward-tau), which the checkpoint holds beside the reward
+    net."""
     out = run(script, *data_flags, *flags, "--iterations", "3", "--output-dir", str(tmp_path / "unbroken"))
     assert out.returncode == 0, out.stderr[-2000:]
     unbroken = rows_without_timing(only_run_dir(tmp_path / "unbroken"))
@@ -93,7 +92,7 @@ def test_pal_runs_of_the_other_scripts_resume_exactly(data_flags, tmp_path, scri
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_signal_checkpoints_and_resume_continues_exactly(data_flags, unbroken, tmp_path, signum):
-    flags = [*data_flags, "--leader", "ral", "--iterations", "4", "--output-dir", str(tmp_path), "--save-every", "100"]
+    flags = [*data_flags, "--iterations", "4", "--output-dir", str(tmp_path), "--save-every", "100"]
     process = subprocess.Popen([sys.executable, "rankirl_rank.py", *flags], cwd=ROOT, stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE,
                                text=True, env=ONE_THREAD)
@@ -197,7 +196,6 @@ def test_resume_refuses_another_run(data_flags, tmp_path):
     ml = load_script("rankirl_ml")
     for extra, needle in [(["--dataset", "medium"], "--dataset medium-replay, not medium"),
                           (["--seed", "7"], "--seed 1, not 7"),
-                          (["--leader", "ral"], "--leader pal, not ral"),
                           (["--num-expert-trajs", "3"], "--num-expert-trajs 4, not 3"),
                           # a smaller model buffer would not hold the restored one, a larger one would sample
                           # unwritten rows
@@ -214,7 +212,7 @@ def test_resume_refuses_another_run(data_flags, tmp_path):
 @pytest.mark.parametrize("name", ["rankirl_ml", "rankirl_rank", "rankirl_ml_rank"])
 def test_resume_checks_the_world_model_and_the_shapes_it_restores(tmp_path, name):
     """The flags whose change the checkpoint could not carry: the world model, the rollout length (the model buffer's
-    size) and the reward horizon (RAL's history of [N, H] rollouts); --iterations may grow."""
+    size) and the reward horizon (the steps the reward is fit on); --iterations may grow."""
     script = load_script(name)
     args = script.Args(world_model_path="wm.pt", rollout_length=5, reward_horizon=20, iterations=4)
     path = str(tmp_path / "checkpoint.pt")
@@ -235,6 +233,21 @@ def test_resume_checks_the_world_model_and_the_shapes_it_restores(tmp_path, name
     assert script.load_checkpoint(path, args)["args"] == older["args"]
     with pytest.raises(SystemExit, match="--reward-tau 1.0, not 0.5"):
         script.load_checkpoint(path, replace(args, reward_tau=0.5))
+
+
+@pytest.mark.parametrize("name", ["rankirl_ml", "rankirl_rank", "rankirl_ml_rank"])
+def test_resume_refuses_a_run_of_the_removed_reward_leader(tmp_path, name):
+    """A checkpoint of an older run with --leader ral (since removed) is refused in one line, not resumed as PAL;
+    one with --leader pal, the only leader now, resumes."""
+    script = load_script(name)
+    args = script.Args(world_model_path="wm.pt", rollout_length=5, reward_horizon=20, iterations=4)
+    path = str(tmp_path / "checkpoint.pt")
+    torch.save(dict(variant=f"{name}.py", args=dict(asdict(args), leader="ral")), path)
+    with pytest.raises(SystemExit) as e:
+        script.load_checkpoint(path, args)
+    one_line_error(e, f"{path} was run with --leader ral, which this version no longer has (git history has it)")
+    torch.save(dict(variant=f"{name}.py", args=dict(asdict(args), leader="pal")), path)
+    assert script.load_checkpoint(path, args)["args"]["leader"] == "pal"
 
 
 def test_resumed_wall_time_continues_from_the_checkpoint(data_flags, tmp_path):

@@ -481,15 +481,14 @@ def read_progress(run_root):
         return os.path.join(run_root, run_dir), list(csv.DictReader(f))
 
 
-@pytest.mark.parametrize("leader", ["pal", "ral"])
-def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_file, hopper_expert_file,
+@pytest.mark.parametrize("expert_starts", [False, True])
+def test_smoke_end_to_end_on_nan_reward_data(variant, expert_starts, tmp_path, hopper_file, hopper_expert_file,
                                              world_model_file):
     out = run_script(variant.__name__, "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path",
                      hopper_expert_file,
-                     "--world-model-path", world_model_file, "--leader", leader, "--output-dir", str(tmp_path), *SMOKE,
-                     # RAL's runs also branch from expert states
-                     *(["--expert-start-ratio", "0.5", "--penalty-members", "elites"]
-                       if leader == "ral" else []))
+                     "--world-model-path", world_model_file, "--output-dir", str(tmp_path), *SMOKE,
+                     # branches from expert states too, the penalty over the elites
+                     *(["--expert-start-ratio", "0.5", "--penalty-members", "elites"] if expert_starts else []))
     assert out.returncode == 0, out.stderr[-3000:]
     assert f"{variant.__name__}.py:" not in out.stderr, out.stderr[-3000:]  # no warning from the script's own lines
     run_dir, rows = read_progress(tmp_path)
@@ -499,11 +498,11 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(run_dir))
     with open(os.path.join(run_dir, "args.json")) as f:
         saved = json.load(f)
-    assert saved["penalty_members"] == ("elites" if leader == "ral" else "all")
-    assert saved["leader"] == leader and saved["expert_start_ratio"] == (0.5 if leader == "ral" else 0.0)
+    assert saved["penalty_members"] == ("elites" if expert_starts else "all")
+    assert saved["expert_start_ratio"] == (0.5 if expert_starts else 0.0)
     assert saved["rollout_length"] == 43 and saved["penalty"] == "max-std"  # task defaults resolved
     # the loss's schedule
-    assert saved["reward_steps"] == (10 if leader == "pal" else 5)
+    assert saved["reward_steps"] == 10
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     assert {"actor", "qf", "qf_target", "reward_net", "actor_optimizer", "q_optimizer", "alpha_optimizer",
             "reward_optimizer"} <= set(checkpoint)
@@ -513,8 +512,8 @@ def test_smoke_end_to_end_on_nan_reward_data(variant, leader, tmp_path, hopper_f
     assert sum(line.startswith("iter ") and "min left" in line for line in out.stdout.splitlines()) == 2
 
 
-def test_reward_every_expert_starts_and_ral_pairing(tmp_path, hopper_file, hopper_expert_file, world_model_file):
-    """RAL, reward steps every 2nd iteration, half the branches from expert states, h = 1 (so each buffer row is a
+def test_reward_every_and_expert_starts(tmp_path, hopper_file, hopper_expert_file, world_model_file):
+    """Reward steps every 2nd iteration, half the branches from expert states, h = 1 (so each buffer row is a
     start state), evaluations every 2nd iteration and at the last. The main loop is the same line for line in all
     three scripts (test_scripts.py), so one runs it."""
     v = load_script("rankirl_rank")
@@ -523,27 +522,19 @@ def test_reward_every_expert_starts_and_ral_pairing(tmp_path, hopper_file, hoppe
              "--eval-every", "2", "--eval-episodes", "1", "--num-expert-trajs", str(n_trajs), "--no-cuda"]
     out = run_script("rankirl_rank", "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path",
                      hopper_expert_file,
-                     "--world-model-path", world_model_file, "--output-dir", str(tmp_path), "--leader", "ral",
-                     "--reward-every", "2",
+                     "--world-model-path", world_model_file, "--output-dir", str(tmp_path), "--reward-every", "2",
                      "--expert-start-ratio", "0.5", *flags)
     assert out.returncode == 0, out.stderr[-3000:]
     run_dir, rows = read_progress(tmp_path)
     assert [int(r["iteration"]) for r in rows] == [2, 3]  # every --eval-every 2, and the last iteration whatever it is
     checkpoint = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
-    # reward steps on iterations 1 and 3 only: two rollouts in RAL's history; iteration 2 logs iteration 1's reward
-    # figures
-    history = checkpoint["agent_history"]
-    assert len(history) == 2
+    # reward steps on iterations 1 and 3 only: iteration 2 logs iteration 1's reward figures
     reward_logs = [line.split("| reward ")[1].split(" |")[0] for line in out.stdout.splitlines()
                    if line.startswith("iter ")]
     assert len(reward_logs) == 3 and reward_logs[1] == reward_logs[0] != reward_logs[2]
-    # RAL pairs history row j with expert trajectory j % N: each rollout's row i starts from expert i's first state
     expert = v.load_expert_trajectories(hopper_expert_file, "Hopper-v4", n_trajs, 200)
     expert_obs, _, expert_mask = (torch.as_tensor(x) for x in expert)
     obs_dim = expert_obs.shape[-1]
-    for agent_sa, agent_mask in history:
-        assert agent_sa.shape[:2] == (n_trajs, 200) and agent_mask[:, 0].all()
-        torch.testing.assert_close(agent_sa[:, 0, :obs_dim], expert_obs[:, 0], rtol=0, atol=0)
     # branch starts: per iteration, batch / 2 dataset states, then batch / 2 states of the expert's trajectories
     starts = checkpoint["model_buffer"]["observations"].reshape(3, batch, obs_dim)
     dataset_states, expert_states = v.load_dataset(hopper_file,
@@ -780,7 +771,7 @@ def _checkpoint_of_a_cpu_run(variant, tmp_path, capturable: bool) -> dict:
     path = str(tmp_path / "checkpoint.pt")
     variant.save_run(path, dict(actor=actor, actor_optimizer=optimizer), torch.zeros(1),
                      variant.ModelBuffer(4, 11, 3, "cpu"),
-                     torch.device("cpu"), agent_history=[], reward_info=dict(steps=1))
+                     torch.device("cpu"), reward_info=dict(steps=1))
     return torch.load(path, weights_only=False)
 
 
@@ -907,12 +898,11 @@ exec(compile(tree, path, "exec"), ns)
 calls, batches, update_reward, sac_batch = [], [], ns["update_reward"], ns["sac_batch"]
 
 def recording_update(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args):
-    history = torch.cat([sa for sa, _ in ns["agent_history"]])
-    # which history row each is
-    rows = [next(j for j in range(len(history)) if torch.equal(history[j], row)) for row in agent_sa]
-    paired = [torch.equal(expert_sa[i], ns["expert_sa"][j % len(ns["expert_sa"])]) for i, j in enumerate(rows)]
-    masks = [torch.equal(expert_mask[i], ns["expert_mask"][j % len(ns["expert_mask"])]) for i, j in enumerate(rows)]
-    calls.append(dict(steps=steps, patience=patience, history=len(history), rows=rows, paired=paired, masks=masks,
+    obs_dim = ns["expert_obs"].shape[-1]
+    calls.append(dict(steps=steps, patience=patience, shape=list(agent_sa.shape[:2]),
+                      starts=torch.equal(agent_sa[:, 0, :obs_dim], ns["expert_obs"][:, 0]),
+                      newest=agent_sa is ns["agent_sa"], first_steps=bool(agent_mask[:, 0].all()),
+                      expert=expert_sa is ns["expert_sa"] and expert_mask is ns["expert_mask"],
                       any_end=bool((~expert_mask).any())))
     return update_reward(net, optimizer, agent_sa, agent_mask, expert_sa, expert_mask, steps, patience, args)
 
@@ -926,17 +916,18 @@ json.dump(dict(calls=calls, batches=sorted(set(batches))), open(out, "w"))
 """
 
 
-def test_ral_reward_steps_pair_each_history_rollout_with_its_expert(tmp_path, hopper_file, hopper_expert_file,
-                                                                    world_model_file):
-    """RAL's reward update, as the main loop calls it: --reward-steps fixed steps (no early stopping) on N rows drawn
-    from every rollout so far (not only the first), each paired with the expert trajectory it started from (history
-    row j with expert j % N, its mask too); SAC's batches hold int(batch_size * real_ratio) dataset rows."""
+def test_reward_update_refits_on_the_newest_rollouts_from_the_expert_starts(tmp_path, hopper_file,
+                                                                            hopper_expert_file, world_model_file):
+    """The reward update, as the main loop calls it: each iteration on that iteration's N agent rollouts only, row i
+    started from expert trajectory i's first state, against all N demonstrations (their masks too), with the
+    --reward-steps cap and the --reward-patience early stop; SAC's batches hold int(batch_size * real_ratio) dataset
+    rows."""
     n_trajs = 5
     out = subprocess.run([sys.executable, "-c", RECORD_REWARD_UPDATES, "rankirl_rank.py", str(tmp_path / "calls.json"),
                           "--env", "hopper",
                           "--dataset-path", hopper_file, "--expert-dataset-path", hopper_expert_file,
                           "--world-model-path", world_model_file,
-                          "--output-dir", str(tmp_path), "--leader", "ral", "--iterations", "4", "--policy-steps", "2",
+                          "--output-dir", str(tmp_path), "--iterations", "4", "--policy-steps", "2",
                           "--rollout-batch-size", "32", "--rollout-length", "2", "--eval-every", "4", "--eval-episodes",
                           "1",
                           "--num-expert-trajs", str(n_trajs), "--reward-horizon", "30", "--real-ratio", "0.25",
@@ -945,25 +936,24 @@ def test_ral_reward_steps_pair_each_history_rollout_with_its_expert(tmp_path, ho
     assert out.returncode == 0, out.stderr[-3000:]
     recorded = json.load(open(tmp_path / "calls.json"))
     calls = recorded["calls"]
-    assert [c["history"] for c in calls] == [n_trajs, 2 * n_trajs, 3 * n_trajs, 4 * n_trajs]
-    assert all(c["steps"] == 5 and c["patience"] is None for c in calls)  # RAL_REWARD_STEPS, fixed
-    assert all(len(c["rows"]) == n_trajs and all(c["paired"]) and all(c["masks"]) for c in calls)
+    assert len(calls) == 4 and all(c["steps"] == 10 and c["patience"] == 3 for c in calls)  # the defaults
+    assert all(c["shape"] == [n_trajs, 30] and c["starts"] and c["first_steps"] for c in calls)
+    assert all(c["newest"] and c["expert"] for c in calls)
     assert any(c["any_end"] for c in calls)  # some demonstrations end within the horizon: the masks differ
-    assert max(j for c in calls for j in c["rows"]) >= n_trajs  # later rollouts are drawn too
     assert recorded["batches"] == [[256, 64]]
 
 
-@pytest.mark.parametrize("env, dataset, leader, expected", [
+@pytest.mark.parametrize("env, dataset, expected", [
     # (rollout_length, penalty_coef, penalty, reward_steps, eval_env_id): Offline ML-IRL's per-task configs; expert data
     # borrows medium-expert's, random data medium-replay's
-    ("hopper", "random", "pal", (43, 5.90, "max-std", 10, "Hopper-v4")),
-    ("halfcheetah", "expert", "ral", (5, 4.56, "max-std", 5, "HalfCheetah-v4")),
-    ("walker2d", "medium", "pal", (37, 0.99, "ensemble-std", 10, "Walker2d-v4")),
+    ("hopper", "random", (43, 5.90, "max-std", 10, "Hopper-v4")),
+    ("halfcheetah", "expert", (5, 4.56, "max-std", 10, "HalfCheetah-v4")),
+    ("walker2d", "medium", (37, 0.99, "ensemble-std", 10, "Walker2d-v4")),
 ])
-def test_task_defaults_resolve_per_env_and_dataset(tmp_path, env, dataset, leader, expected):
+def test_task_defaults_resolve_per_env_and_dataset(tmp_path, env, dataset, expected):
     """The flags left to their per-task defaults, as args.json records them (written before any data is read: here the
     run stops at its missing dataset)."""
-    out = run_script("rankirl_rank", "--env", env, "--dataset", dataset, "--leader", leader, "--dataset-path",
+    out = run_script("rankirl_rank", "--env", env, "--dataset", dataset, "--dataset-path",
                      str(tmp_path / "none.hdf5"),
                      "--output-dir", str(tmp_path), "--no-cuda")
     _clean_error(out, "none.hdf5", "no such file")
