@@ -105,7 +105,7 @@ class Args:
     """steps of each expert trajectory and agent rollout in a reward update"""
     reward_every: int = 1
     """iterations between reward updates"""
-    # more moved the reward too far (ML: to the clamp; ranking: dips)
+    # 10: more steps moved the reward too far (ML: to the clamp; ranking: dips)
     reward_steps: int = 10
     """gradient steps per reward update at most: the cap of its early-stopped refit on the newest rollouts"""
     reward_patience: int = 3
