@@ -111,8 +111,6 @@ class Args:
     """gradient steps per reward update at most: the cap of its early-stopped refit on the newest rollouts"""
     reward_patience: int = 3
     """stop after this many steps without a lower held-out loss; 0: no holdout, all steps"""
-    reward_tau: float = 1.0
-    """SAC's reward: a Polyak average of the reward net, moved this share to it per update; 1: the net"""
     # the l2 term gives the linear loss a minimum, so the reward cannot drift to the clamp (eq. 3 alone did)
     reward_l2: float = 0.1
     """c of the l2 term c (mean_A (r - m)^2 + mean_E (r - m)^2), m = 1/(2c): least at agent 0, expert 1/c; 0: eq. 3"""
@@ -170,7 +168,6 @@ def resolve(args: Args) -> Args:
     graphs, cuda = args.cuda_graph_updates, args.cuda and torch.cuda.is_available()
     errors += [error for failed, error in [
         (args.reward_patience < 0, f"{flag['reward_patience']}: must be at least 0 (0: no early stopping)"),
-        (not 0 < args.reward_tau <= 1, f"{flag['reward_tau']}: must be in (0, 1] (1: SAC reads the reward net)"),
         (graphs < 0 or (graphs > 0 and not cuda),
          f"{flag['cuda_graph_updates']}: needs a CUDA device and a count >= 1 (0: eager)"),
         (graphs > 0 and args.policy_steps % graphs, f"{flag['cuda_graph_updates']} must divide {flag['policy_steps']}"),
@@ -537,21 +534,6 @@ class RewardNet(nn.Module):
         return self.net(sa).squeeze(-1).clamp(-10, 10)
 
 
-def make_reward(obs_dim: int, act_dim: int, args: Args, device) -> tuple:
-    """The reward net, its Adam, and SAC's reward net (a copy under --reward-tau)."""
-    reward_net = RewardNet(obs_dim, act_dim).to(device).eval()
-    optimizer = torch.optim.Adam(reward_net.parameters(), lr=args.reward_lr, weight_decay=args.reward_weight_decay,
-                                 fused=True)
-    return reward_net, optimizer, copy.deepcopy(reward_net) if args.reward_tau < 1 else reward_net
-
-
-def move_average(average: nn.Module, net: nn.Module, tau: float) -> None:
-    if average is not net:
-        for a, x in zip(average.state_dict().values(), net.state_dict().values()):
-            if a.is_floating_point():  # not BN's step count
-                a.lerp_(x, tau)
-
-
 # ---- reward loss: maximum likelihood (eq. 3) ----
 def reward_inputs(agent_sa, agent_mask, expert_sa, expert_mask, args) -> dict:
     """The loss's inputs: sa [N, H, d], mask [N, H] -> the agent's and the expert's real steps"""
@@ -641,8 +623,7 @@ def write_csv(path: str, rows: list) -> None:
 
 # what a resumed run shares with the original (--iterations may grow)
 RUN_IDENTITY = ("env", "dataset", "dataset_path", "expert_dataset_path", "num_expert_trajs", "seed",
-                "world_model_path", "rollout_batch_size", "rollout_length", "model_retain_iterations", "reward_horizon",
-                "reward_tau")
+                "world_model_path", "rollout_batch_size", "rollout_length", "model_retain_iterations", "reward_horizon")
 
 
 def load_checkpoint(path: str, args: Args) -> dict:
@@ -653,9 +634,10 @@ def load_checkpoint(path: str, args: Args) -> dict:
     if checkpoint["variant"] != os.path.basename(__file__):
         raise SystemExit(f"error: {path} is a run of {checkpoint['variant']}, not {os.path.basename(__file__)}; "
                          "resume it with that script")
-    if checkpoint["args"].get("leader", "pal") != "pal":  # an older run's reward as leader
-        raise SystemExit(f"error: {path} was run with --leader ral, which this version no longer has "
-                         "(git history has it)")
+    for key, kept in dict(leader="pal", reward_tau=1.0).items():  # removed flags, at the value this version runs
+        if checkpoint["args"].get(key, kept) != kept:
+            raise SystemExit(f"error: {path} was run with --{key.replace('_', '-')} {checkpoint['args'][key]}, which "
+                             "this version no longer has (git history has it)")
     for key in RUN_IDENTITY:
         saved = checkpoint["args"].get(key, getattr(Args, key))  # newer than the run: its default
         if saved != getattr(args, key):
@@ -783,13 +765,14 @@ if __name__ == "__main__":
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr, fused=True, capturable=graphs)
     q_optimizer = torch.optim.Adam(qf.parameters(), lr=args.q_lr, fused=True, capturable=graphs)
     alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True, capturable=graphs)
-    reward_net, reward_optimizer, sac_reward = make_reward(obs_dim, act_dim, args, device)
+    reward_net = RewardNet(obs_dim, act_dim).to(device).eval()
+    reward_optimizer = torch.optim.Adam(reward_net.parameters(), lr=args.reward_lr,
+                                        weight_decay=args.reward_weight_decay, fused=True)
     buffer = ModelBuffer(args.model_retain_iterations * args.rollout_batch_size * args.rollout_length, obs_dim,
                          act_dim, device)
     num_real = int(args.batch_size * args.real_ratio)
     expert_states, num_expert_starts = expert_obs[expert_mask], int(args.rollout_batch_size * args.expert_start_ratio)
     networks = dict(actor=actor, qf=qf, qf_target=qf_target, reward_net=reward_net)
-    networks |= dict(sac_reward=sac_reward) if sac_reward is not reward_net else {}
     modules = dict(**networks, actor_optimizer=actor_optimizer, q_optimizer=q_optimizer,
                    alpha_optimizer=alpha_optimizer, reward_optimizer=reward_optimizer)
     progress, start_time, sac_updates, first_iteration, last_saved = [], time.time(), 0, 1, None
@@ -803,7 +786,7 @@ if __name__ == "__main__":
     def policy_updates(num_updates: int) -> dict:
         """SAC updates, each on a fresh batch. -> the last one's losses"""
         for _ in range(num_updates):
-            batch = sac_batch(dataset, buffer, sac_reward, args.batch_size, num_real, args.penalty_coef)
+            batch = sac_batch(dataset, buffer, reward_net, args.batch_size, num_real, args.penalty_coef)
             info = sac_update(batch, actor, qf, qf_target, log_alpha, actor_optimizer, q_optimizer, alpha_optimizer,
                               args, target_entropy)
         return info
@@ -819,7 +802,6 @@ if __name__ == "__main__":
             agent_sa, agent_mask = torch.cat([agent["observations"], agent["actions"]], -1), agent["mask"]  # [N, H, d]
             reward_info = update_reward(reward_net, reward_optimizer, agent_sa, agent_mask, expert_sa, expert_mask,
                                         args.reward_steps, args.reward_patience, args)  # PAL: the reward follows
-            move_average(sac_reward, reward_net, args.reward_tau)
         reward_time = device_time(device) - iteration_start
 
         # model rollouts, the data of Alg. 1 lines 8-9 (MOPO)

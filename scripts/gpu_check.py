@@ -200,10 +200,6 @@ def check_resumes(out: str, cuda: bool) -> dict:
     result["graph_run_resumed_equals_unbroken"] = resumed == unbroken
     result["graph_run_returns"] = dict(unbroken=[r["eval_return"] for r in unbroken],
                                        resumed=[r["eval_return"] for r in resumed])
-    extras = graphs + ["--reward-tau", "0.2"]  # SAC's averaged reward
-    unbroken = variant_run("extras_unbroken", extras, None, iterations=(4, 4))
-    result["graph_run_tau_resumed_equals_unbroken"] = variant_run("extras_resumed", extras, extras,
-                                                                  iterations=(2, 4)) == unbroken
     return result
 
 

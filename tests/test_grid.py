@@ -216,7 +216,7 @@ def test_a_finished_run_made_with_other_settings_stops_the_grid(grid, tmp_path):
     with pytest.raises(SystemExit, match=re.escape(f"error: {run_dir}: finished, but its args.json cannot be read")):
         grid.check_finished_settings(runs)
     saved = {**settings, "data_dir": "/elsewhere", "cuda": True, "resume": run_dir}  # where and how: not compared
-    del saved["reward_tau"]  # an older run, from before a flag: what it lacks is not compared
+    del saved["reward_l2"]  # an older run, from before a flag: what it lacks is not compared
     with open(os.path.join(run_dir, "args.json"), "w") as f:
         json.dump(saved, f)
     grid.check_finished_settings(runs)

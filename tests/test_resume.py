@@ -68,26 +68,17 @@ def test_stopped_and_resumed_run_equals_the_unbroken_run(data_flags, unbroken, t
     assert len(unbroken) == 4 and float(unbroken[-1]["eval_return"]) != float(unbroken[0]["eval_return"])
 
 
-@pytest.mark.parametrize("script, flags", [("rankirl_ml.py", []), ("rankirl_ml_rank.py", []),
-                                           ("rankirl_rank.py", ["--reward-tau", "0.5"])])
-def test_runs_of_the_other_scripts_resume_exactly(data_flags, tmp_path, script, flags):
-    """The other two scripts, and SAC's averaged reward (--reward-tau), which the checkpoint holds beside the reward
-    net."""
-    out = run(script, *data_flags, *flags, "--iterations", "3", "--output-dir", str(tmp_path / "unbroken"))
+@pytest.mark.parametrize("script", ["rankirl_ml.py", "rankirl_ml_rank.py"])
+def test_runs_of_the_other_scripts_resume_exactly(data_flags, tmp_path, script):
+    out = run(script, *data_flags, "--iterations", "3", "--output-dir", str(tmp_path / "unbroken"))
     assert out.returncode == 0, out.stderr[-2000:]
     unbroken = rows_without_timing(only_run_dir(tmp_path / "unbroken"))
-    out = run(script, *data_flags, *flags, "--iterations", "1", "--output-dir", str(tmp_path / "resumed"))
+    out = run(script, *data_flags, "--iterations", "1", "--output-dir", str(tmp_path / "resumed"))
     assert out.returncode == 0, out.stderr[-2000:]
     run_dir = only_run_dir(tmp_path / "resumed")
-    assert ("sac_reward" in torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)) == bool(flags)
-    out = run(script, *data_flags, *flags, "--iterations", "3", "--output-dir", str(tmp_path / "resumed"),
-              "--resume", run_dir)
+    out = run(script, *data_flags, "--iterations", "3", "--output-dir", str(tmp_path / "resumed"), "--resume", run_dir)
     assert out.returncode == 0 and "resumed" in out.stdout, out.stderr[-2000:]
     assert rows_without_timing(run_dir) == unbroken and len(unbroken) == 3
-    if flags:  # the original run's average: resumed with another, it stops
-        out = run(script, *data_flags, "--iterations", "4", "--output-dir", str(tmp_path / "resumed"), "--resume",
-                  run_dir)
-        assert out.returncode != 0 and "was run with --reward-tau 0.5, not 1.0" in out.stderr + out.stdout
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
@@ -222,32 +213,33 @@ def test_resume_checks_the_world_model_and_the_shapes_it_restores(tmp_path, name
                                ("rollout_length", 6, "--rollout-length 5, not 6"),
                                ("reward_horizon", 30, "--reward-horizon 20, not 30"),
                                ("env", "walker2d", "--env hopper, not walker2d"),
-                               ("expert_dataset_path", "e.hdf5", "--expert-dataset-path None, not e.hdf5"),
-                               # SAC's reward net: a copy or the net itself
-                               ("reward_tau", 0.5, "--reward-tau 1.0, not 0.5")]:
+                               ("expert_dataset_path", "e.hdf5", "--expert-dataset-path None, not e.hdf5")]:
         with pytest.raises(SystemExit, match=needle):
             script.load_checkpoint(path, replace(args, **{key: value}))
-    # a run from before --reward-tau existed ran without it: the default
-    older = dict(variant=f"{name}.py", args={k: v for k, v in asdict(args).items() if k != "reward_tau"})
+    # a run from before a flag existed ran without it: its default
+    older = dict(variant=f"{name}.py", args={k: v for k, v in asdict(args).items() if k != "expert_dataset_path"})
     torch.save(older, path)
     assert script.load_checkpoint(path, args)["args"] == older["args"]
-    with pytest.raises(SystemExit, match="--reward-tau 1.0, not 0.5"):
-        script.load_checkpoint(path, replace(args, reward_tau=0.5))
+    with pytest.raises(SystemExit, match="--expert-dataset-path None, not e.hdf5"):
+        script.load_checkpoint(path, replace(args, expert_dataset_path="e.hdf5"))
 
 
 @pytest.mark.parametrize("name", ["rankirl_ml", "rankirl_rank", "rankirl_ml_rank"])
-def test_resume_refuses_a_run_of_the_removed_reward_leader(tmp_path, name):
-    """A checkpoint of an older run with --leader ral (since removed) is refused in one line, not resumed as PAL;
-    one with --leader pal, the only leader now, resumes."""
+def test_resume_refuses_a_run_of_a_removed_flag(tmp_path, name):
+    """A checkpoint of an older run with --leader ral or --reward-tau below 1 (both since removed) is refused in one
+    line, not resumed as this version's PAL with SAC on the reward net; one with --leader pal and --reward-tau 1.0,
+    what this version does, resumes."""
     script = load_script(name)
     args = script.Args(world_model_path="wm.pt", rollout_length=5, reward_horizon=20, iterations=4)
     path = str(tmp_path / "checkpoint.pt")
-    torch.save(dict(variant=f"{name}.py", args=dict(asdict(args), leader="ral")), path)
-    with pytest.raises(SystemExit) as e:
-        script.load_checkpoint(path, args)
-    one_line_error(e, f"{path} was run with --leader ral, which this version no longer has (git history has it)")
-    torch.save(dict(variant=f"{name}.py", args=dict(asdict(args), leader="pal")), path)
-    assert script.load_checkpoint(path, args)["args"]["leader"] == "pal"
+    for old, flag in [(dict(leader="ral"), "--leader ral"), (dict(reward_tau=0.5), "--reward-tau 0.5")]:
+        torch.save(dict(variant=f"{name}.py", args=dict(asdict(args), **old)), path)
+        with pytest.raises(SystemExit) as e:
+            script.load_checkpoint(path, args)
+        one_line_error(e, f"{path} was run with {flag}, which this version no longer has (git history has it)")
+    torch.save(dict(variant=f"{name}.py", args=dict(asdict(args), leader="pal", reward_tau=1.0)), path)
+    saved = script.load_checkpoint(path, args)["args"]
+    assert (saved["leader"], saved["reward_tau"]) == ("pal", 1.0)
 
 
 def test_resumed_wall_time_continues_from_the_checkpoint(data_flags, tmp_path):
