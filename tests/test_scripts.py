@@ -379,7 +379,8 @@ def test_benchmark_uses_no_onednn_code_of_the_variants():
 
 SCRIPTS_WITH_ARGS = ["rankirl_ml.py", "rankirl_rank.py", "rankirl_ml_rank.py", "world_model.py",
                      "scripts/make_dataset.py",
-                     "scripts/benchmark_speed.py", "scripts/plot_results.py", "scripts/gpu_check.py", "scripts/grid.py"]
+                     "scripts/benchmark_speed.py", "scripts/plot_results.py", "scripts/gpu_check.py", "scripts/grid.py",
+                     "scripts/diagnose_falls.py"]
 
 
 def _args_class(tree):
@@ -449,3 +450,36 @@ def test_variants_copy_world_models_data_and_model_code_unchanged():
             assert code(getattr(variant.GaussianEnsemble, method)) == code(getattr(wm.GaussianEnsemble,
                                                                                    method)), (name, method)
         assert variant.D4RL_URL == wm.D4RL_URL and variant.ENV_IDS == wm.ENV_IDS
+
+
+def test_diagnose_falls_probes_a_finished_runs_falls(tmp_path, hopper_file, hopper_expert_file):
+    """A 2-iteration run's hopper falls at once: each fall probed, model branches from before it run, JSON written."""
+    run = lambda *a: subprocess.run([sys.executable, *a], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                                    env=ONE_THREAD)
+    world_model = str(tmp_path / "hopper.pt")
+    out = run("world_model.py", "--env", "hopper", "--dataset-path", hopper_file, "--save-path", world_model,
+              "--max-epochs", "1", "--no-cuda", "--output-dir", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-3000:]
+    out = run("rankirl_ml.py", "--env", "hopper", "--dataset-path", hopper_file, "--expert-dataset-path",
+              hopper_expert_file, "--world-model-path", world_model, "--output-dir", str(tmp_path / "runs"),
+              "--iterations", "2", "--policy-steps", "10", "--rollout-batch-size", "128", "--eval-every", "1",
+              "--eval-episodes", "1", "--num-expert-trajs", "5", "--no-cuda")
+    assert out.returncode == 0, out.stderr[-3000:]
+    (run_dir,) = (tmp_path / "runs").glob("hopper-medium-replay__rankirl_ml__1__*")
+    out = run("scripts/diagnose_falls.py", str(run_dir), "--episodes", "2", "--branches", "4", "--model-horizon", "30",
+              "--reference-states", "500", "--json", str(tmp_path / "falls.json"))
+    assert out.returncode == 0, out.stderr[-3000:]
+    (result,) = json.load(open(tmp_path / "falls.json"))
+    assert result["iteration"] == 2 and len(result["episodes"]) == 2
+    falls = [e for e in result["episodes"] if e["fell"]]
+    assert falls, result["episodes"]  # an untrained hopper falls within its first hundred steps
+    for episode in falls:
+        probes = {p["before_fall"]: p for p in episode["probes"]}
+        assert 5 in probes and all(probes[k]["t"] == episode["length"] - k for k in probes)
+        assert all(p["dist_data"] > 0 and p["penalty"] >= 0 and p["disagreement"] >= 0 for p in probes.values())
+        assert all(0 <= m["ended"] <= 1 for m in episode["model_ends"]) and episode["model_ends"][0]["before_fall"] == 5
+    assert result["model_episodes"]["horizon"] == 30 and 1 <= result["model_episodes"]["median_length"] <= 30
+    assert result["on_data"]["penalty"] > 0 and "fell" in out.stdout and "model branches from T - 5" in out.stdout
+    out = run("scripts/diagnose_falls.py", str(tmp_path))
+    assert out.returncode != 0 and out.stderr.strip().splitlines()[-1] == (
+        f"error: {tmp_path}: no args.json; pass the directory of a finished run")
