@@ -6,8 +6,8 @@ For a finished run (its `args.json` and `checkpoint.pt`): the policy's determini
 the variant evaluates it (episode i reset with seed + i). For each episode that ends by a fall (a termination, not
 the time limit), at a few steps t before the fall T:
 - `dist_data`, `dist_expert`: the distance from the state to its nearest neighbour among the dataset's states and
-  the expert's, each dimension scaled by the dataset's standard deviation (a state of D is about 0.01 from another
-  sample of D): how far the policy has left what it was trained on;
+  the expert's, each dimension scaled by the dataset's standard deviation, against the same distance between D's
+  own states (`D to D`): how far the policy has left what it was trained on;
 - `penalty`: U(s, a) as the run computes it; `disagreement`: the members' spread of predicted means, the epistemic
   part alone (the mean over dimensions of the std across members); each against its median on D;
 - `q`: min of the twin critics at (s, pi(s));
