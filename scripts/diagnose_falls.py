@@ -89,10 +89,10 @@ def diagnose(run_dir: str, args: Args) -> dict:
         distances = torch.cdist(states / scale, reference / scale)
         return distances.masked_fill(distances == 0, float("inf")).min(1).values
 
-    def disagreement(obs, act):
+    def disagreement(obs, act):  # in chunks, as model_step: the ensemble's activations on all of D would not fit
         with torch.no_grad():
-            mean, _ = model(obs, act)
-        return mean.std(0).mean(-1)
+            means = [model(o, a)[0] for o, a in zip(obs.split(4096), act.split(4096))]
+        return torch.cat(means, dim=1).std(0).mean(-1)
 
     torch.manual_seed(args.seed)
     on_data = dict(penalty=float(v.model_step(model, data_obs, data_act, flags["penalty"])[1].median()),
@@ -114,13 +114,15 @@ def diagnose(run_dir: str, args: Args) -> dict:
             states = torch.as_tensor(np.array(states), dtype=torch.float32)
             actions = torch.as_tensor(np.array(actions), dtype=torch.float32)
             length = len(states)
-            steps = [t for t in [50] + [length - k for k in BEFORE] if 0 <= t < length]
+            labelled = [(label, t) for label, t in [("t = 50", 50)] + [(f"T - {k}", length - k) for k in BEFORE]
+                        if 0 <= t < length]
+            steps = [t for _, t in labelled]
             with torch.no_grad():
                 q = qf(states[steps], actor.act(states[steps])).min(0).values
             _, penalty = v.model_step(model, states[steps], actions[steps], flags["penalty"])
-            episode["probes"] = [dict(t=t, before_fall=length - t, dist_data=float(dd), dist_expert=float(de),
+            episode["probes"] = [dict(at=label, t=t, before_fall=length - t, dist_data=float(dd), dist_expert=float(de),
                                       penalty=float(u), disagreement=float(g), q=float(qv))
-                                 for t, dd, de, u, g, qv in zip(steps, nearest(states[steps], data_obs),
+                                 for (label, t), dd, de, u, g, qv in zip(labelled, nearest(states[steps], data_obs),
                                                                 nearest(states[steps], expert_obs), penalty,
                                                                 disagreement(states[steps], actions[steps]), q)]
             episode["model_ends"] = []
@@ -149,10 +151,9 @@ def report(result: dict) -> None:
           f"{sorted(e['length'] for e in episodes)}, {len(falls)} of {len(episodes)} fell")
     print(f"  on D: penalty median {on_data['penalty']:.3f}, disagreement median {on_data['disagreement']:.4f}, "
           f"D to D {on_data['dist_data']:.2f}")
-    for lead in [None] + list(BEFORE):
-        probes = [p for e in falls for p in e["probes"] if (p["t"] == 50 if lead is None else p["before_fall"] == lead)]
+    for at in ["t = 50"] + [f"T - {k}" for k in BEFORE]:
+        probes = [p for e in falls for p in e["probes"] if p["at"] == at]
         if probes:
-            at = "t = 50" if lead is None else f"T - {lead}"
             print(f"  {at:>7}: " + ", ".join(f"{k} {np.median([p[k] for p in probes]):.3g}"
                                            for k in ("dist_data", "dist_expert", "penalty", "disagreement", "q")))
     for lead in BRANCH_LEADS:

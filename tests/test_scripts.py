@@ -474,7 +474,8 @@ def test_diagnose_falls_probes_a_finished_runs_falls(tmp_path, hopper_file, hopp
     falls = [e for e in result["episodes"] if e["fell"]]
     assert falls, result["episodes"]  # an untrained hopper falls within its first hundred steps
     for episode in falls:
-        probes = {p["before_fall"]: p for p in episode["probes"]}
+        probes = {p["before_fall"]: p for p in episode["probes"] if p["at"] != "t = 50"}
+        assert all(p["at"] == f"T - {k}" for k, p in probes.items())
         assert 5 in probes and all(probes[k]["t"] == episode["length"] - k for k in probes)
         assert all(p["dist_data"] > 0 and p["penalty"] >= 0 and p["disagreement"] >= 0 for p in probes.values())
         assert all(0 <= m["ended"] <= 1 for m in episode["model_ends"]) and episode["model_ends"][0]["before_fall"] == 5
