@@ -10,7 +10,7 @@ to world_model.py. The variants and world_model.py run as commands, unchanged. W
   ENV-DATASET__rankirl_VARIANT__SEED__TIME/      the variants' run directories (progress.csv, args.json, checkpoint.pt)
   logs/KEY.log, status/KEY.json                  each job's output and its last state
   results.md, results.json                       per (env, dataset, variant): final scores, mean +- std, IQM + CI
-  results_iqm.png, learning_curves.png           rliable's interval estimates; the curves of scripts/plot_results.py
+  results_iqm.png, learning_curves.png           rliable's interval estimates; the paper's figures 1 and 2
 Rerunning the same command skips finished runs, resumes stopped ones from their checkpoints (`--resume`), leaves
 SLURM jobs that are still queued or running alone, and says what it does. A run is finished when its progress.csv
 reaches --iterations (the variants always evaluate their last iteration).
@@ -927,7 +927,9 @@ def results_markdown(results: dict, args: Args) -> str:
         lines += [f"- {m['env']}-{m['dataset']} {VARIANT_LABELS[m['variant']]} seed {m['seed']}: {m['state']} "
                   f"(log `{m['log']}`)" for m in results["missing"]]
     lines += ["", "Figures: `results_iqm.png` (the IQMs and their intervals), `learning_curves.png` "
-              "(scripts/plot_results.py's curves, mean +- std over seeds).", ""]
+              "(scripts/plot_results.py's curves, mean +- std over seeds: a panel per task comparing the variants, "
+              "the paper's figure 2, and per env the world models' coverage, pooled over variants, its figure 1).",
+              ""]
     return "\n".join(lines)
 
 

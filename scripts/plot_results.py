@@ -2,11 +2,12 @@
 
     python scripts/plot_results.py runs/halfcheetah-medium-replay__rankirl_* --out results.png
 
-Each RUN_DIR is a directory a variant wrote (`{env}-{dataset}__{variant}__{seed}__{time}/progress.csv`). One
-panel per env compares the variants (the paper's figure 2); when the runs cover more than one dataset (world
-models trained on medium-replay and on medium-expert), a second row of panels compares the datasets (the paper's
-figure 1: more coverage, better policies), each dataset's curve the mean over all its runs, every variant and
-seed. `--metric eval_return` plots raw returns instead, `--metric episode_length` the evaluation episodes' mean length.
+Each RUN_DIR is a directory a variant wrote (`{env}-{dataset}__{variant}__{seed}__{time}/progress.csv`). A row
+per env: one panel per (env, dataset) compares the variants (the paper's figure 2); where an env's runs cover more
+than one dataset (world models trained on medium-replay and on medium-expert), a last panel compares the datasets
+(the paper's figure 1: more coverage, better policies), each dataset's curve the mean over all its runs, every
+variant and seed. `--metric eval_return` plots raw returns instead, `--metric episode_length` the evaluation
+episodes' mean length.
 It also prints each run's final value (the mean of its last three evaluations: single evaluations swing) and,
 per env, dataset and variant, their mean +- std over seeds and their interquartile mean (IQM) with its 95%
 stratified bootstrap confidence interval (rliable; Agarwal et al., NeurIPS 2021), the statistics that
@@ -106,36 +107,60 @@ def mean_std(curves):
     return np.array(common), values.mean(0), values.std(0)
 
 
-def draw(ax, groups, title, metric, unit="seed"):
-    for label, curves in sorted(groups.items()):
+DATASET_ORDER = ("random", "medium", "medium-replay", "medium-expert", "expert")  # D4RL's, the panels' columns
+
+
+def draw(ax, groups, title, metric, colors, unit="seed"):
+    for label, curves in sorted(groups.items(), key=lambda item: list(colors).index(item[0])):
         x, mean, std = mean_std(curves)
-        ax.plot(x, mean, label=f"{label} ({len(curves)} {unit}{'s' if len(curves) > 1 else ''})")
-        ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+        ax.plot(x, mean, color=colors[label], label=f"{label} ({len(curves)} {unit}{'s' if len(curves) > 1 else ''})")
+        ax.fill_between(x, mean - std, mean + std, color=colors[label], alpha=0.2)
     ax.set_title(title)
     ax.set_xlabel("iteration")
     ax.set_ylabel(metric.replace("_", " "))
     ax.legend(fontsize=8)
 
 
-def plot_curves(runs, out: str, metric: str) -> None:
-    """The figure: per env, the variants' curves (and, over several datasets, the datasets' pooled curves)."""
+def plot_curves(runs, out: str, metric: str) -> list:
+    """The figure, a row per env: a panel per (env, dataset) comparing the variants (the paper's figure 2) and, where
+    an env has runs on several datasets, a last panel comparing their world models, each dataset's curve pooled over
+    every variant and seed (figure 1). -> the panels' titles, row by row"""
     envs = sorted({r[0] for r in runs})
-    rows = 2 if len({r[1] for r in runs}) > 1 else 1
-    fig, axes = plt.subplots(rows, len(envs), figsize=(6 * len(envs), 4 * rows), squeeze=False)
-    for column, env in enumerate(envs):
-        by_variant, by_dataset = defaultdict(list), defaultdict(list)
-        for run_env, dataset, variant, iterations, values, _ in runs:
-            if run_env == env:
-                by_variant[f"{variant}, {dataset}" if rows > 1 else variant].append((iterations, values))
-                by_dataset[f"{dataset} model"].append((iterations, values))
-        draw(axes[0, column], by_variant, f"{env}: variants", metric)
-        if rows > 1:
-            draw(axes[1, column], by_dataset, f"{env}: world-model coverage (all variants)", metric, unit="run")
+    datasets = sorted({r[1] for r in runs}, key=lambda d: (d not in DATASET_ORDER, DATASET_ORDER.index(d)
+                                                           if d in DATASET_ORDER else d))
+    coverage = [env for env in envs if len({r[1] for r in runs if r[0] == env}) > 1]
+    columns = len(datasets) + bool(coverage)
+    fig, axes = plt.subplots(len(envs), columns, figsize=(5.5 * columns, 3.8 * len(envs)), squeeze=False)
+    # one color per variant and per dataset, the same in every panel
+    colors = {v: f"C{i}" for i, v in enumerate(sorted({r[2] for r in runs}))}
+    colors |= {f"{d} model": f"C{len(colors) + i}" for i, d in enumerate(datasets)}
+    titles = []
+    for row, env in enumerate(envs):
+        for column, dataset in enumerate(datasets):
+            by_variant = defaultdict(list)
+            for run_env, run_dataset, variant, iterations, values, _ in runs:
+                if (run_env, run_dataset) == (env, dataset):
+                    by_variant[variant].append((iterations, values))
+            if by_variant:
+                titles.append(f"{env} {dataset}: variants")
+                draw(axes[row, column], by_variant, titles[-1], metric, colors)
+            else:
+                axes[row, column].axis("off")
+        if env in coverage:
+            by_dataset = defaultdict(list)
+            for run_env, dataset, _, iterations, values, _ in runs:
+                if run_env == env:
+                    by_dataset[f"{dataset} model"].append((iterations, values))
+            titles.append(f"{env}: world-model coverage (every variant)")
+            draw(axes[row, -1], by_dataset, titles[-1], metric, colors, unit="run")
+        elif coverage:
+            axes[row, -1].axis("off")
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     fig.savefig(out + ".tmp.png", dpi=120)
     plt.close(fig)
     os.replace(out + ".tmp.png", out)
+    return titles
 
 
 if __name__ == "__main__":

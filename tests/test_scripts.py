@@ -52,6 +52,22 @@ def test_stability_of_the_second_half():
     assert plot.stability(iterations, [80] * 16) == (0.0, 0)
 
 
+def test_plot_curves_panels_per_task_and_coverage_per_env(tmp_path):
+    plot = load_script("scripts/plot_results")
+    dirs = [fake_run(tmp_path, env, dataset, variant, 1, np.linspace(0, 50, 6))
+            for env, dataset in [("walker2d", "medium-replay"), ("hopper", "medium-expert"),
+                                 ("hopper", "medium-replay")]
+            for variant in ("rankirl_ml", "rankirl_rank")]
+    runs = [plot.read_run(d, "normalized_score") for d in dirs]
+    titles = plot.plot_curves(runs, str(tmp_path / "curves.png"), "normalized_score")
+    # rows by env, columns in D4RL's dataset order, the coverage panel last and only where an env has two datasets
+    assert titles == ["hopper medium-replay: variants", "hopper medium-expert: variants",
+                      "hopper: world-model coverage (every variant)", "walker2d medium-replay: variants"]
+    assert plot.plot_curves(runs[:2], str(tmp_path / "one.png"), "normalized_score") == [
+        "walker2d medium-replay: variants"]
+    assert sorted(f for f in os.listdir(tmp_path) if f.endswith(".png")) == ["curves.png", "one.png"]
+
+
 def test_plot_results_draws_a_png(tmp_path):
     runs = [fake_run(tmp_path, "hopper", dataset, variant, seed, np.linspace(0, 50 + seed, 6))
             for dataset in ("medium-replay", "medium-expert") for variant in ("rankirl_ml",
