@@ -79,14 +79,14 @@ def write_d4rl(path, episodes, nan_rewards=True, with_next_observations=True):
 
 
 def write_minari(path, episodes):
-    """Minari layout: a group per episode with T + 1 observations."""
+    """Minari layout: a group per episode with T + 1 observations; the true rewards (training never reads them)."""
     with h5py.File(path, "w") as f:
         for i, episode in enumerate(episodes):
             obs, act, next_obs, reward, terminated, truncated = (np.array(x) for x in zip(*episode))
             g = f.create_group(f"episode_{i}")
             g["observations"] = np.concatenate([obs, next_obs[-1:]])
             g["actions"] = act
-            g["rewards"] = np.full(len(episode), np.nan)
+            g["rewards"] = reward
             g["terminations"] = terminated
             g["truncations"] = truncated
     return path

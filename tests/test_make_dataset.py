@@ -251,7 +251,7 @@ def test_episode_bookkeeping():
     assert data["timeouts"][-1] and not data["terminals"][-1]
     data["terminals"][-1], data["timeouts"][-1] = True, False
     md.close_last_episode(data)  # a terminated last step stays a termination only
-    assert not data["timeouts"][-1]
+    assert data["terminals"][-1] and not data["timeouts"][-1]
 
 
 def test_write_is_atomic(tmp_path):

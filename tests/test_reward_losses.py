@@ -91,10 +91,13 @@ def test_reward_steps_lower_the_loss_and_order_the_levels(module):
     optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
     with torch.no_grad():
         loss_before = loss_of(rank, net.train(), agent, agent_mask, expert, expert_mask, args)[0].item()
+        own_before = loss_of(module, net, agent, agent_mask, expert, expert_mask, args)[0].item()
     module.update_reward(net, optimizer, agent, agent_mask, expert, expert_mask, 150, None, args)
     with torch.no_grad():
         loss_after = loss_of(rank, net.train(), agent, agent_mask, expert, expert_mask, args)[0].item()
-    assert loss_after < 0.2 * loss_before, (loss_before, loss_after)
+        own_after = loss_of(module, net, agent, agent_mask, expert, expert_mask, args)[0].item()
+    assert loss_after < 0.2 * loss_before, (loss_before, loss_after)  # the ranking term falls in both
+    assert own_after < own_before - 1, (own_before, own_after)  # and the variant's own loss
     net.eval()
     after = level_means(module, net, agent, agent_mask, expert, args)
     assert all(a < b for a, b in zip(after, after[1:])), after  # agent < mixes (in order) < expert

@@ -66,6 +66,9 @@ def test_plot_curves_panels_per_task_and_coverage_per_env(tmp_path):
     assert plot.plot_curves(runs[:2], str(tmp_path / "one.png"), "normalized_score") == [
         "walker2d medium-replay: variants"]
     assert sorted(f for f in os.listdir(tmp_path) if f.endswith(".png")) == ["curves.png", "one.png"]
+    for name in ("curves.png", "one.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / "curves.png").stat().st_size > 2 * (tmp_path / "one.png").stat().st_size  # 4 panels, not 1
 
 
 def test_plot_results_draws_a_png(tmp_path):

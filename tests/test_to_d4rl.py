@@ -24,7 +24,8 @@ def test_minari_converts_to_the_d4rl_table(tmp_path, hopper_episodes):
         np.testing.assert_array_equal(converted[key], d4rl[key], err_msg=key)
     assert not (tmp_path / "out" / "c.hdf5.tmp").exists()
     with h5py.File(tmp_path / "out" / "c.hdf5") as f:
-        assert np.isnan(f["rewards"][:]).all()  # carried over as they were, never read in training
+        rewards = np.concatenate([[step[3] for step in episode] for episode in hopper_episodes])
+        np.testing.assert_array_equal(f["rewards"][:], rewards.astype(np.float32))  # carried over, never read
 
 
 def test_without_next_observations_the_next_row_is_s_prime_inside_an_episode(tmp_path, hopper_episodes):

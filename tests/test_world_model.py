@@ -250,8 +250,18 @@ def test_save_load_predict_round_trip(tmp_path, fitted):
     one_line_error(e, path, "hopper")
 
 
-def test_rewards_are_never_read(tmp_path, hopper_episodes):
-    """The same fit on a file with true rewards and on one with NaN rewards gives identical weights."""
+def test_rewards_are_never_read(tmp_path, hopper_episodes, monkeypatch):
+    """Loading never opens the rewards, and the same fit on a file with true rewards and on one with NaN rewards gives
+    identical weights."""
+    read, get = [], h5py.Group.__getitem__
+    monkeypatch.setattr(h5py.Group, "__getitem__", lambda group, key: read.append(key) or get(group, key))
+    path = str(write_d4rl(tmp_path / "true.hdf5", hopper_episodes[:60], nan_rewards=False))
+    for script in ("world_model", "rankirl_ml", "rankirl_rank", "rankirl_ml_rank"):  # each has its own copy
+        monkeypatch.setitem(sys.modules, script, None)  # load_script's fresh import is put back by undo()
+        read.clear()
+        load_script(script).load_dataset(path, "Hopper-v4")
+        assert "observations" in read and "rewards" not in read, (script, read)
+    monkeypatch.undo()
     weights = []
     for nan in (True, False):
         path = write_d4rl(tmp_path / f"nan_{nan}.hdf5", hopper_episodes[:60], nan_rewards=nan)
