@@ -165,6 +165,21 @@ def test_a_diverged_model_state_ends_its_branch_and_stays_out_of_sac(data_flags,
     obs = torch.as_tensor(ml.load_dataset(hopper_file, "Hopper-v4")["observations"][:500])
     next_obs, uncertainty = ml.model_step(model, obs, torch.zeros(500, 3), "max-std")
     assert 0 < (~torch.isfinite(next_obs).all(-1)).sum() < 500 and torch.isfinite(uncertainty).all()
+    branch = ml.rollout(ml.Actor(11, 3), model, obs, 4, ml.hopper_done, "max-std")
+    diverged = ~torch.isfinite(branch["next_observations"]).all(-1)  # [500, 4]
+    assert diverged.any() and branch["dones"][diverged].all()  # a non-finite state ends its step...
+    assert not (branch["mask"][:, 1:] & diverged.cummax(1).values[:, :-1]).any()  # ...and its branch for good
+    assert torch.isfinite(branch["observations"]).all()  # no later step starts from it
+    # SAC's target at an end is its reward, whatever the next state holds (`where`, not 0 * NaN)
+    torch.manual_seed(0)
+    actor, qf, qf_target = ml.Actor(11, 3), ml.TwinQ(11, 3), ml.TwinQ(11, 3)
+    log_alpha = torch.zeros(1, requires_grad=True)
+    optimizers = [torch.optim.Adam(p, lr=1e-3) for p in (actor.parameters(), qf.parameters(), [log_alpha])]
+    batch = dict(observations=obs[:8], actions=torch.zeros(8, 3), rewards=torch.arange(8.0),
+                 next_observations=torch.full((8, 11), float("nan")), dones=torch.ones(8))
+    q = qf(batch["observations"], batch["actions"]).detach()
+    info = ml.sac_update(batch, actor, qf, qf_target, log_alpha, *optimizers, ml.Args(), -1.5)
+    torch.testing.assert_close(info["qf_loss"], ((q - batch["rewards"]) ** 2).mean(1).sum())
     out = run("rankirl_ml.py", *flags, "--iterations", "2", "--reward-patience", "0", "--reward-steps", "7",
               "--output-dir", str(tmp_path))
     assert out.returncode == 0, out.stderr[-2000:]

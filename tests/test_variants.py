@@ -726,7 +726,7 @@ def test_cuda_smoke_run_with_cuda_graphs(variant, tmp_path, hopper_file, hopper_
 
 
 @needs_cuda
-def test_cuda_trained_actor_scores_as_its_cpu_twin(variant):
+def test_evaluate_takes_a_cuda_actor_scores_it_as_on_cpu_and_leaves_it_on_cuda(variant):
     torch.manual_seed(0)
     actor = variant.Actor(11, 3)
     cpu_returns, cpu_lengths = variant.evaluate(actor, "Hopper-v4", 2, seed=5)
