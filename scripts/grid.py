@@ -840,16 +840,19 @@ def collect_results(args: Args, out: str) -> dict:
 
 
 def results_table(results: dict, args: Args) -> List[str]:
-    """results.md's first table, the one --readme copies: per (env, dataset) and variant, mean +- std and IQM [CI]."""
+    """results.md's first table, the one --readme copies: per (env, dataset) and variant, mean +- std and IQM [CI]
+    (one seed: its score alone, which has neither)."""
     cells = {(c["env"], c["dataset"], c["variant"]): c for c in results["cells"]}
     lines = ["| env, world-model data | " + " | ".join(VARIANT_LABELS[v] for v in args.variants) + " |",
              "|---|" + "---|" * len(args.variants)]
     for env, dataset in grid_tasks(args):
         row = []
         for c in (cells[(env, dataset, variant)] for variant in args.variants):
-            seeds = f"{len(c['seeds'])} seed{'s' * (len(c['seeds']) != 1)}"
-            row.append(f"{c['mean']:.1f} +- {c['std']:.1f}; IQM {fmt_ci(c['iqm'], *c['iqm_ci'])} ({seeds})"
-                       if c["final_scores"] else "no finished run")
+            if len(c["final_scores"]) > 1:
+                row.append(f"{c['mean']:.1f} +- {c['std']:.1f}; IQM {fmt_ci(c['iqm'], *c['iqm_ci'])} "
+                           f"({len(c['seeds'])} seeds)")
+            else:
+                row.append(f"{c['mean']:.1f} (1 seed)" if c["final_scores"] else "no finished run")
         lines.append(f"| {env}, {dataset} | " + " | ".join(row) + " |")
     return lines
 

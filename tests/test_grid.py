@@ -320,12 +320,16 @@ def test_readme_gets_the_results_table_between_its_markers(grid, tmp_path):
     before, after = "# Title\n\nText.\n", "\nMore text.\n"
     readme.write_text(before + "<!-- grid.py results: grid/results.md -->\nold table\n"
                       "<!-- end of grid.py results -->" + after)
-    args = grid.Args(envs=["hopper"], datasets=["medium-replay"], variants=["ml", "rank"], seeds=[1, 2], iterations=3,
-                     score="d4rl", output_dir=str(out), readme=str(readme))
+    args = grid.Args(envs=["hopper"], datasets=["medium-replay"], variants=["ml", "rank", "ml_rank"], seeds=[1, 2],
+                     iterations=3, score="d4rl", output_dir=str(out), readme=str(readme))
+    run_dir = fake_run(out, "hopper-medium-replay__rankirl_rank__1", 1, None, False)
+    with open(os.path.join(run_dir, "progress.csv"), "w") as f:
+        f.write("iteration,normalized_score\n1,20\n2,30\n3,40\n")
     results = grid.write_results(args, str(out))
     table = grid.results_table(results, args)
+    # one seed has no spread and no interval: its score alone
     assert table[2].startswith("| hopper, medium-replay | 65.0 +- 15.0; IQM 65.0 [") and table[2].endswith(
-        "(2 seeds) | no finished run |")
+        "(2 seeds) | 30.0 (1 seed) | no finished run |")
     assert (out / "results.md").read_text().split("\n\n")[2] == "\n".join(table)  # the first table of results.md
     expected = (before + "<!-- grid.py results: grid/results.md -->\n" + "\n".join(table) + "\n"
                 "<!-- end of grid.py results -->" + after)
