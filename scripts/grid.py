@@ -793,7 +793,7 @@ def collect_results(args: Args, out: str) -> dict:
     for env, dataset in grid_tasks(args):
         source = score_source(args, env, dataset)
         for variant in args.variants:
-            seeds, finals, run_dirs, swings, dips, machines = [], [], [], [], [], []
+            seeds, finals, run_dirs, swings, dips, machines, own_curves = [], [], [], [], [], [], []
             for seed in args.seeds:
                 key = run_key(env, dataset, variant, seed)
                 state, run_dir = find_run(out, key, args.iterations)
@@ -812,13 +812,16 @@ def collect_results(args: Args, out: str) -> dict:
                 run_dirs.append(os.path.relpath(run_dir, out))
                 machines.append(" + ".join(job_machines(log_path(out, key))) or "not recorded")
                 curves.append((env, dataset, VARIANT_LABELS[variant], its, scores, seed))
+                own_curves.append((its, scores))
             cell = dict(env=env, dataset=dataset, variant=variant, score=source[0], seeds=seeds,
                         final_scores=finals, run_dirs=run_dirs, swings=swings, dips=dips, machines=machines)
             if finals:
                 iqm, lower, upper = plot_results.iqm_interval(np.array(finals), args.bootstrap_reps,
                                                               args.bootstrap_seed)
+                reached, peak, peak_iteration = plot_results.curve_summary(own_curves)
                 cell.update(mean=float(np.mean(finals)), std=float(np.std(finals)), iqm=iqm, iqm_ci=[lower, upper],
-                            swing=float(np.nanmean(swings)) if np.isfinite(swings).any() else None)
+                            swing=float(np.nanmean(swings)) if np.isfinite(swings).any() else None,
+                            reached=reached, peak=peak, peak_iteration=peak_iteration)
             cells.append(cell)
     aggregates = []
     tasks = grid_tasks(args)
@@ -908,13 +911,16 @@ def results_markdown(results: dict, args: Args) -> str:
              *results_table(results, args), "", machines_line(cells), "", "## Per (env, dataset, variant)", "",
              "Stability over each run's second half (scripts/plot_results.py's `stability`): `swing`, the mean "
              "absolute change between consecutive evaluations, averaged over seeds; `dips`, evaluations more than "
-             f"{plot_results.DIP_POINTS} points below their half's median, per seed.", "",
-             "| env | dataset | variant | seeds | final scores | mean +- std | IQM [95% CI] | swing | dips |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             f"{plot_results.DIP_POINTS} points below their half's median, per seed. The seeds' mean curve (at the "
+             f"iterations every seed evaluated): `reaches {plot_results.REACHED}`, its first iteration at "
+             f"{plot_results.REACHED} or more; `peak`, its highest score, at that iteration.", "",
+             f"| env | dataset | variant | seeds | final scores | mean +- std | IQM [95% CI] | swing | dips | "
+             f"reaches {plot_results.REACHED} | peak |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in cells:
         swing = "-" if c.get("swing") is None else f"{c['swing']:.1f}"
+        curve = f"{c['reached'] or '-'} | {c['peak']:.1f} at {c['peak_iteration']}" if c["final_scores"] else ""
         stats = (f"{c['mean']:.1f} +- {c['std']:.1f} | {fmt_ci(c['iqm'], *c['iqm_ci'])} | {swing} | "
-                 + ", ".join(map(str, c["dips"])) if c["final_scores"] else "- | - | - | -")
+                 + ", ".join(map(str, c["dips"])) + f" | {curve}" if c["final_scores"] else "- | - | - | - | - | -")
         seeds, finals = ", ".join(map(str, c["seeds"])), ", ".join(f"{v:.1f}" for v in c["final_scores"])
         lines.append(f"| {c['env']} | {c['dataset']} | {VARIANT_LABELS[c['variant']]} | {seeds or '-'} | "
                      f"{finals or '-'} | {stats} |")

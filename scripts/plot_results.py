@@ -11,8 +11,8 @@ episodes' mean length.
 It also prints each run's final value (the mean of its last three evaluations: single evaluations swing) and,
 per env, dataset and variant, their mean +- std over seeds and their interquartile mean (IQM) with its 95%
 stratified bootstrap confidence interval (rliable; Agarwal et al., NeurIPS 2021), the statistics that
-scripts/grid.py writes to results.md, and the runs' stability in their second half (`swing`, `dips`: see
-`stability`).
+scripts/grid.py writes to results.md, the runs' stability in their second half (`swing`, `dips`: see
+`stability`), and how fast and how high the seeds' mean curve goes (`curve_summary`).
 """
 
 import csv
@@ -107,6 +107,17 @@ def mean_std(curves):
     return np.array(common), values.mean(0), values.std(0)
 
 
+REACHED = 80  # a mean curve at this score has learned the task: 80% of the way from random to expert
+
+
+def curve_summary(curves) -> tuple:
+    """How fast and how high the seeds' mean curve goes (the report's figure 2 compares both): (the first iteration
+    it reaches REACHED, None if never; its peak; the peak's iteration)."""
+    x, mean, _ = mean_std(curves)
+    reached = x[mean >= REACHED]
+    return (int(reached[0]) if len(reached) else None), float(mean.max()), int(x[mean.argmax()])
+
+
 DATASET_ORDER = ("random", "medium", "medium-replay", "medium-expert", "expert")  # D4RL's, the panels' columns
 
 
@@ -169,19 +180,22 @@ if __name__ == "__main__":
     datasets = sorted({r[1] for r in runs})
     plot_curves(runs, args.out, args.metric)
     print(f"wrote {args.out} from {len(runs)} runs")
-    finals, stabilities = defaultdict(list), defaultdict(list)
+    finals, stabilities, curves = defaultdict(list), defaultdict(list), defaultdict(list)
     for env, dataset, variant, iterations, values, seed in runs:
         finals[env, dataset, variant].append((seed, final_value(values)))
         stabilities[env, dataset, variant].append(stability(iterations, values))
+        curves[env, dataset, variant].append((iterations, values))
     for (env, dataset, variant), seeds in sorted(finals.items()):
         per_seed = ", ".join(f"{value:.1f} (seed {seed})" for seed, value in seeds)
         over_seeds = np.array([value for _, value in seeds])
         iqm, lower, upper = iqm_interval(over_seeds, args.bootstrap_reps, args.bootstrap_seed)
         swings, dips = np.array(stabilities[env, dataset, variant]).T
+        reached, peak, peak_iteration = curve_summary(curves[env, dataset, variant])
         print(f"{env} {dataset} {variant}: final {args.metric} {per_seed}; "
               f"mean {over_seeds.mean():.1f} +- {over_seeds.std():.1f}; IQM {iqm:.1f} [{lower:.1f}, {upper:.1f}] "
               f"({CONFIDENCE:.0%} stratified bootstrap CI); second half: swing {np.mean(swings):.1f}, "
-              f"dips {', '.join(str(int(d)) for d in dips)}")
+              f"dips {', '.join(str(int(d)) for d in dips)}; mean curve: reaches {REACHED} at iteration "
+              f"{reached or '-'}, peak {peak:.1f} at {peak_iteration}")
     if len(datasets) > 1:
         for env in sorted({r[0] for r in runs}):
             for dataset in datasets:

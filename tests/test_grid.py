@@ -277,8 +277,11 @@ def test_results_carry_each_cells_swing_and_dips(grid, tmp_path):
     (cell,) = results["cells"]
     # the second half is iterations 5-8: seed 1 swings (10 + 40 + 40) / 3 and dips once (20 < median 55 - 30)
     assert cell["swing"] == pytest.approx(((10 + 40 + 40) / 3 + 0) / 2) and cell["dips"] == [1, 0]
+    # the seeds' mean curve: 30, 40, 35, 60, 50, 55, 35, 55; never 80, its peak 60 at iteration 4
+    assert (cell["reached"], cell["peak"], cell["peak_iteration"]) == (None, 60.0, 4)
     table = grid.results_markdown(results, args)
-    assert "| hopper | medium-replay | ML | 1, 2 | 46.7, 50.0 | 48.3 +- 1.7 |" in table and "| 15.0 | 1, 0 |" in table
+    assert "| hopper | medium-replay | ML | 1, 2 | 46.7, 50.0 | 48.3 +- 1.7 |" in table
+    assert "| 15.0 | 1, 0 | - | 60.0 at 4 |" in table
 
 
 def test_results_name_each_runs_hardware_from_its_log(grid, tmp_path):

@@ -42,6 +42,15 @@ def test_mean_std_averages_runs_over_their_common_iterations():
     np.testing.assert_allclose(std, [1.0, 1.0])
 
 
+def test_curve_summary_of_the_seeds_mean():
+    plot = load_script("scripts/plot_results")
+    curves = [(np.array([5, 10, 15, 20]), np.array([40.0, 70, 100, 90])), (np.array([5, 10, 15, 20]),
+                                                                          np.array([60.0, 90, 80, 110]))]
+    assert plot.curve_summary(curves) == (10, 100.0, 20)  # mean 50, 80, 90, 100: 80 first at 10, the peak at 20
+    assert plot.curve_summary(curves[:1]) == (15, 100.0, 15)
+    assert plot.curve_summary([(np.array([5, 10]), np.array([10.0, 20.0]))])[0] is None
+
+
 def test_stability_of_the_second_half():
     plot = load_script("scripts/plot_results")
     iterations = np.arange(5, 85, 5)  # 16 evaluations, midpoint 40: the last 8 count
