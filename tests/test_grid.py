@@ -3,6 +3,7 @@ stopped halfway and resumed to the same results; a failing run reported while th
 rule; and the statistics against rliable's own functions and a bootstrap written out by hand."""
 
 import csv
+import glob
 import json
 import os
 import re
@@ -357,6 +358,8 @@ def test_local_grid_runs_world_model_first_then_the_runs_and_writes_the_results(
         assert log.startswith(f"== grid.py on {socket.gethostname()} ({grid.machine()}): starting: ")
         assert log.strip().splitlines()[-1].startswith("final normalized score")
         assert "training one with world_model.py" not in log  # never trains its own world model
+        (args_json,) = glob.glob(str(out / f"{key}__*" / "args.json"))  # written as the run starts
+        assert os.path.getmtime(out / "world_models" / "hopper-medium-replay.pt") <= os.path.getmtime(args_json)
         assert json.loads((out / "status" / f"{key}.json").read_text())["state"] == "done"
     assert "world models: 1 done | runs: 4 done, 0 failed (of 4)" in result.stdout  # the progress view
     assert "hopper-medium-replay Rank seed 2  done     iteration 3/3, score" in result.stdout
