@@ -918,9 +918,9 @@ def results_markdown(results: dict, args: Args) -> str:
              f"reaches {plot_results.REACHED} | peak |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in cells:
         swing = "-" if c.get("swing") is None else f"{c['swing']:.1f}"
-        curve = f"{c['reached'] or '-'} | {c['peak']:.1f} at {c['peak_iteration']}" if c["final_scores"] else ""
         stats = (f"{c['mean']:.1f} +- {c['std']:.1f} | {fmt_ci(c['iqm'], *c['iqm_ci'])} | {swing} | "
-                 + ", ".join(map(str, c["dips"])) + f" | {curve}" if c["final_scores"] else "- | - | - | - | - | -")
+                 f"{', '.join(map(str, c['dips']))} | {c['reached'] or '-'} | {c['peak']:.1f} at {c['peak_iteration']}"
+                 if c["final_scores"] else "- | - | - | - | - | -")
         seeds, finals = ", ".join(map(str, c["seeds"])), ", ".join(f"{v:.1f}" for v in c["final_scores"])
         lines.append(f"| {c['env']} | {c['dataset']} | {VARIANT_LABELS[c['variant']]} | {seeds or '-'} | "
                      f"{finals or '-'} | {stats} |")

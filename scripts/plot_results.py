@@ -122,7 +122,8 @@ DATASET_ORDER = ("random", "medium", "medium-replay", "medium-expert", "expert")
 
 
 def draw(ax, groups, title, metric, colors, unit="seed"):
-    for label, curves in sorted(groups.items(), key=lambda item: list(colors).index(item[0])):
+    for label in (label for label in colors if label in groups):  # the legend in the colors' order
+        curves = groups[label]
         x, mean, std = mean_std(curves)
         ax.plot(x, mean, color=colors[label], label=f"{label} ({len(curves)} {unit}{'s' if len(curves) > 1 else ''})")
         ax.fill_between(x, mean - std, mean + std, color=colors[label], alpha=0.2)
@@ -136,10 +137,14 @@ def plot_curves(runs, out: str, metric: str) -> list:
     """The figure, a row per env: a panel per (env, dataset) comparing the variants (the paper's figure 2) and, where
     an env has runs on several datasets, a last panel comparing their world models, each dataset's curve pooled over
     every variant and seed (figure 1). -> the panels' titles, row by row"""
-    envs = sorted({r[0] for r in runs})
-    datasets = sorted({r[1] for r in runs}, key=lambda d: (d not in DATASET_ORDER, DATASET_ORDER.index(d)
-                                                           if d in DATASET_ORDER else d))
-    coverage = [env for env in envs if len({r[1] for r in runs if r[0] == env}) > 1]
+    by_task, by_env = defaultdict(lambda: defaultdict(list)), defaultdict(lambda: defaultdict(list))
+    for env, dataset, variant, iterations, values, _ in runs:
+        by_task[env, dataset][variant].append((iterations, values))
+        by_env[env][f"{dataset} model"].append((iterations, values))
+    envs = sorted(by_env)
+    datasets = sorted({d for _, d in by_task}, key=lambda d: (DATASET_ORDER.index(d) if d in DATASET_ORDER
+                                                              else len(DATASET_ORDER), d))
+    coverage = [env for env in envs if len(by_env[env]) > 1]
     columns = len(datasets) + bool(coverage)
     fig, axes = plt.subplots(len(envs), columns, figsize=(5.5 * columns, 3.8 * len(envs)), squeeze=False)
     # one color per variant and per dataset, the same in every panel
@@ -148,22 +153,14 @@ def plot_curves(runs, out: str, metric: str) -> list:
     titles = []
     for row, env in enumerate(envs):
         for column, dataset in enumerate(datasets):
-            by_variant = defaultdict(list)
-            for run_env, run_dataset, variant, iterations, values, _ in runs:
-                if (run_env, run_dataset) == (env, dataset):
-                    by_variant[variant].append((iterations, values))
-            if by_variant:
+            if (env, dataset) in by_task:
                 titles.append(f"{env} {dataset}: variants")
-                draw(axes[row, column], by_variant, titles[-1], metric, colors)
+                draw(axes[row, column], by_task[env, dataset], titles[-1], metric, colors)
             else:
                 axes[row, column].axis("off")
         if env in coverage:
-            by_dataset = defaultdict(list)
-            for run_env, dataset, _, iterations, values, _ in runs:
-                if run_env == env:
-                    by_dataset[f"{dataset} model"].append((iterations, values))
             titles.append(f"{env}: world-model coverage (every variant)")
-            draw(axes[row, -1], by_dataset, titles[-1], metric, colors, unit="run")
+            draw(axes[row, -1], by_env[env], titles[-1], metric, colors, unit="run")
         elif coverage:
             axes[row, -1].axis("off")
     fig.tight_layout()
