@@ -271,4 +271,4 @@ def test_resumed_wall_time_continues_from_the_checkpoint(data_flags, tmp_path):
         rows = list(csv.DictReader(f))
     assert [r["iteration"] for r in rows] == ["1", "2"] and float(rows[1]["wall_time_s"]) > 1e6
     resumed = torch.load(path, weights_only=False)  # saved again by the resumed run, not the file written above
-    assert resumed["iteration"] == 2 and resumed["wall_time_s"] >= float(rows[1]["wall_time_s"])
+    assert resumed["iteration"] == 2 and resumed["wall_time_s"] >= float(rows[1]["wall_time_s"]) - 0.01  # csv: 2 dp
